@@ -1,0 +1,1 @@
+"""Spatial action maps, the UNet and the two-stage training (see the README's roadmap)."""

@@ -1,0 +1,85 @@
+"""The pick-and-place primitive: grasp, lift, carry, lower, release, settle, for B cloths at once.
+
+The gripper is kinematic: approaching and retreating cost no simulation, so the simulated part
+starts with the grasp. Each cloth follows its own schedule and stops stepping once it has
+settled, so a cloth's result does not depend on the rest of the batch.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from .sim import ClothSim
+
+
+@dataclass(frozen=True)
+class PickPlaceConfig:
+    lift_height: float = 0.25      # m above the table while carrying
+    place_height: float = 0.08     # m above the table where the gripper opens
+    lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)
+    move_speed: float = 0.3        # m/s, mean horizontal speed while carrying
+    settle_speed: float = 0.02     # m/s: settled once the fastest particle is slower
+    max_settle_frames: int = 90    # frames of settling at most after the release
+    gripper: int = 0               # which gripper of the simulator does the work
+
+
+def smoothstep(t: np.ndarray) -> np.ndarray:
+    """Ease in and out: zero velocity at both ends of a segment."""
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def gripper_path(start: np.ndarray, place_xy: np.ndarray, config: PickPlaceConfig,
+                 frame_dt: float) -> np.ndarray:
+    """Waypoints per frame (T, 3) from the grasp point: up, across, down."""
+    lift_top = np.array([start[0], start[1], max(config.lift_height, start[2])])
+    above_place = np.array([place_xy[0], place_xy[1], lift_top[2]])
+    lowered = np.array([place_xy[0], place_xy[1], config.place_height])
+    frames = []
+    for a, b, speed in ((start, lift_top, config.lift_speed),
+                        (lift_top, above_place, config.move_speed),
+                        (above_place, lowered, config.lift_speed)):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / speed / frame_dt)))
+        s = smoothstep(np.arange(1, n + 1) / n)[:, None]
+        frames.append(a + s * (b - a))
+    return np.concatenate(frames)
+
+
+def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
+                   config: PickPlaceConfig = PickPlaceConfig(), envs: np.ndarray | None = None) -> dict:
+    """Run one pick-and-place in every cloth of `sim`: picks and places are (B, 2) table points, m.
+
+    Returns {"grasped": (B,) bool, "frames": (B,) frames simulated, "settled": (B,) bool}.
+    A pick that reaches no cloth leaves that cloth untouched (grasped=False, 0 frames).
+    """
+    B = sim.batch
+    picks = np.asarray(picks, dtype=np.float64).reshape(B, 2)
+    places = np.asarray(places, dtype=np.float64).reshape(B, 2)
+    envs = np.ones(B, bool) if envs is None else np.asarray(envs, bool)
+    g = config.gripper
+    grasped = sim.grasp(g, picks, envs) > 0
+    start = sim.gripper_positions()[:, g]
+    paths = [gripper_path(start[b], places[b], config, sim.config.frame_dt) if grasped[b] else
+             np.zeros((0, 3)) for b in range(B)]
+    path_frames = np.array([len(p) for p in paths])
+
+    frames = np.zeros(B, dtype=np.int64)
+    settled = ~grasped
+    active = grasped.copy()
+    targets = sim.gripper_positions()[:, g].copy()
+    f = 0
+    while active.any():
+        carrying = active & (f < path_frames)
+        for b in np.flatnonzero(carrying):
+            targets[b] = paths[b][f]
+        sim.move_gripper(g, targets)
+        sim.step(active=active)
+        frames += active
+        f += 1
+        release = active & (f == path_frames)
+        if release.any():
+            sim.release(g, release)
+        settling = active & (f > path_frames)
+        slow = sim.max_speed() < config.settle_speed
+        settled |= settling & slow
+        active &= ~(settling & (slow | (f - path_frames >= config.max_settle_frames)))
+    return {"grasped": grasped, "frames": frames, "settled": settled}

@@ -1,0 +1,703 @@
+"""XPBD cloth on a table: B copies of one garment simulated together.
+
+One substep, in order (each stage is a `ti.func` with the equation it implements):
+
+    predict         v += g dt, damping, speed clamp, x* = x + v dt   (grasped particles follow their gripper)
+    solve_distance  XPBD distance constraints: stretch on mesh edges, bending across adjacent triangles
+    self_collide    particle-particle repulsion with friction, found through a spatial hash
+    collide_ground  table contact with position-based Coulomb friction
+    update_velocity v = (x* - x) / dt
+
+On the CPU each cloth is solved serially (Gauss-Seidel, bit-for-bit reproducible) and cloths run in
+parallel across cores: the whole frame is one kernel whose outermost loop runs over cloths. On a GPU
+the same stages run as one parallel launch per stage; the distance constraints are graph coloured so
+that a colour touches each particle once (the sweep is then the same Gauss-Seidel order as on the
+CPU), and self-collision gathers its corrections per particle (Jacobi) instead of scattering.
+
+Nothing runs at import: call `ti.init(arch=...)` first (see `init_taichi`).
+"""
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import typing
+
+import numpy as np
+import taichi as ti
+
+if typing.TYPE_CHECKING:
+    from .garments import Garment
+
+GRAVITY = 9.81          # m/s^2, along -z
+NO_GRIPPER = -1
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physical and numerical parameters; every field is a demo flag (`--help`)."""
+    frame_dt: float = 1.0 / 60.0       # s, one frame; `step()` advances whole frames
+    substeps: int = 10                 # substeps per frame (small steps beat many iterations)
+    iterations: int = 1                # constraint sweeps per substep
+    stretch_compliance: float = 0.0    # m/N, XPBD alpha of mesh edges (0 = inextensible)
+    bend_compliance: float = 2.0       # m/N, XPBD alpha of the bending pairs (larger = softer)
+    density: float = 0.2               # kg/m^2, areal density of the fabric (T-shirt cotton ~0.15-0.2)
+    damping: float = 1.0               # 1/s, velocity damping (air drag)
+    thickness: float = 0.012           # m, closest distance two non-neighbouring particles may reach
+    self_collision: bool = True        # particle-particle collision between non-neighbours
+    self_friction: float = 0.3         # 0..1, share of relative tangential motion removed on contact
+    static_friction: float = 0.8       # Coulomb mu_s against the table
+    kinetic_friction: float = 0.6      # Coulomb mu_k against the table
+    max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
+    neighbor_margin: float = 0.5       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
+    max_neighbors: int = 48            # neighbour list capacity per particle
+    grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
+    max_grippers: int = 2              # grippers per cloth
+    blowup_speed: float = 50.0         # m/s; a faster particle (or a NaN) raises ClothSimError
+
+    @property
+    def dt(self) -> float:
+        return self.frame_dt / self.substeps
+
+    @property
+    def max_speed(self) -> float:
+        return self.max_travel * self.thickness / self.dt
+
+    @property
+    def neighbor_radius(self) -> float:
+        return (1.0 + self.neighbor_margin) * self.thickness
+
+
+class ClothSimError(RuntimeError):
+    """The simulation produced NaN or exploded; the message names the environment index."""
+
+
+def init_taichi(arch: str = "cpu", seed: int = 0, **kwargs) -> None:
+    """`ti.init` for entry points: arch is 'cpu', 'cuda' or 'auto' (CUDA when present, else CPU)."""
+    archs = {"cpu": ti.cpu, "cuda": ti.cuda, "gpu": ti.gpu, "auto": ti.gpu}
+    if arch not in archs:
+        raise ValueError(f"arch must be one of {sorted(archs)}, got {arch!r}")
+    ti.init(arch=archs[arch], random_seed=seed, log_level=ti.WARN, **kwargs)
+
+
+def color_constraints(pairs: np.ndarray, n_particles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy graph colouring: no two constraints of one colour share a particle.
+
+    Returns (order, offsets): constraints sorted by colour, and colour c = order[offsets[c]:offsets[c+1]].
+    """
+    used = [0] * n_particles  # bit k set: the particle already has a constraint of colour k
+    colors = np.empty(len(pairs), dtype=np.int64)
+    for c, (i, j) in enumerate(pairs.tolist()):
+        free = ~(used[i] | used[j])
+        k = (free & -free).bit_length() - 1  # lowest free colour
+        if k >= 63:
+            raise ValueError("constraint graph needs more than 63 colours")
+        colors[c] = k
+        used[i] |= 1 << k
+        used[j] |= 1 << k
+    order = np.argsort(colors, kind="stable")
+    offsets = np.searchsorted(colors[order], np.arange(colors.max() + 2))
+    return order, offsets
+
+
+def particle_masses(garment: "Garment", density: float) -> np.ndarray:
+    """Each particle carries a third of the area of its triangles (lumped mass, kg)."""
+    p = garment.rest_positions.astype(np.float64)
+    f = garment.faces
+    area = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
+    mass = np.zeros(len(p))
+    for k in range(3):
+        np.add.at(mass, f[:, k], density * area / 3.0)
+    mass[mass <= 0] = mass[mass > 0].mean()
+    return mass
+
+
+@ti.data_oriented
+class ClothSim:
+    """B cloths of one garment on a table, with up to `max_grippers` grippers each."""
+
+    def __init__(self, garment: "Garment", batch: int = 1, config: SimConfig = SimConfig(),
+                 solver: str = "auto"):
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        if solver == "auto":
+            solver = "serial" if ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64) else "parallel"
+        if solver not in ("serial", "parallel"):
+            raise ValueError(f"solver must be 'auto', 'serial' or 'parallel', got {solver!r}")
+        self.garment, self.batch, self.config, self.solver = garment, batch, config, solver
+        B, N, G = batch, garment.n_particles, config.max_grippers
+        self.n_particles = N
+
+        # constraints: stretch on edges, bending between the vertices opposite each interior edge
+        rest = garment.rest_positions.astype(np.float64)
+        stretch, bend = garment.edges(), garment.bending_pairs()
+        pairs = np.concatenate([stretch, bend]).astype(np.int32)
+        compliance = np.concatenate([np.full(len(stretch), config.stretch_compliance),
+                                     np.full(len(bend), config.bend_compliance)])
+        order, offsets = color_constraints(pairs, N)
+        pairs, compliance = pairs[order], compliance[order]
+        self.n_stretch, self.n_bend = len(stretch), len(bend)
+        self.n_constraints = C = len(pairs)
+        self.color_offsets = offsets.tolist()
+        self.inv_mass0 = (1.0 / particle_masses(garment, config.density)).astype(np.float32)
+
+        # per-particle state, (B, N)
+        self.x = ti.Vector.field(3, ti.f32, shape=(B, N))        # positions, m
+        self.v = ti.Vector.field(3, ti.f32, shape=(B, N))        # velocities, m/s
+        self.x_prev = ti.Vector.field(3, ti.f32, shape=(B, N))   # positions at the substep start
+        self.x_frame = ti.Vector.field(3, ti.f32, shape=(B, N))  # positions at the frame start
+        self.w = ti.field(ti.f32, shape=(B, N))                  # inverse mass (0 while grasped)
+        self.grip = ti.field(ti.i32, shape=(B, N))               # gripper holding the particle, or -1
+        self.grip_offset = ti.Vector.field(3, ti.f32, shape=(B, N))
+        self.dx = ti.Vector.field(3, ti.f32, shape=(B, N))       # parallel solver: gathered corrections
+        self.dx_prev = ti.Vector.field(3, ti.f32, shape=(B, N))
+        self.anchor = ti.field(ti.i32, shape=(B, N))             # nearest held particle, or -1
+        self.anchor_dist = ti.field(ti.f32, shape=(B, N))        # rest-mesh distance to it, m
+        # garment data shared by all cloths
+        self.rest = ti.Vector.field(3, ti.f32, shape=N)
+        self.w0 = ti.field(ti.f32, shape=N)
+        self.pair = ti.Vector.field(2, ti.i32, shape=C)
+        self.edge = ti.Vector.field(2, ti.i32, shape=len(stretch))
+        self.edge_length = ti.field(ti.f32, shape=len(stretch))
+        self.rest_length = ti.field(ti.f32, shape=C)
+        self.alpha = ti.field(ti.f32, shape=C)
+        self.lagrange = ti.field(ti.f32, shape=(B, C) if config.iterations > 1 else (1, 1))
+        # grippers: position at the frame start and the target reached at the frame end
+        self.gripper = ti.Vector.field(3, ti.f32, shape=(B, G))
+        self.gripper_target = ti.Vector.field(3, ti.f32, shape=(B, G))
+        # per-cloth flags and reductions
+        self.active = ti.field(ti.i32, shape=B)
+        self.speed = ti.field(ti.f32, shape=B)          # fastest particle, m/s
+        self.bad = ti.field(ti.i32, shape=B)            # NaN or blow-up seen
+        # spatial hash (per cloth, counting sort): cell h holds entries[start[h]:start[h+1]]
+        self.hash_size = H = 1 << max(4, int(math.ceil(math.log2(2 * N))))
+        self.cell_start = ti.field(ti.i32, shape=(B, H + 1))
+        self.cell_entries = ti.field(ti.i32, shape=(B, N))
+        # neighbour lists within neighbor_radius, reused until the cloth has moved half the margin
+        K = config.max_neighbors if config.self_collision else 1
+        self.neighbors = ti.field(ti.i32, shape=(B, N, K))
+        self.neighbor_count = ti.field(ti.i32, shape=(B, N))
+        self.travel = ti.field(ti.f32, shape=B)         # largest motion since the lists were built
+        self.last_move = ti.field(ti.f32, shape=B)      # largest motion in the last substep
+
+        self.rest.from_numpy(garment.rest_positions.astype(np.float32))
+        self.w0.from_numpy(self.inv_mass0)
+        self.pair.from_numpy(pairs)
+        self.rest_length.from_numpy(np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1)
+                                    .astype(np.float32))
+        self.alpha.from_numpy(compliance.astype(np.float32))
+        self.edge.from_numpy(stretch.astype(np.int32))
+        self.edge_length.from_numpy(np.linalg.norm(rest[stretch[:, 0]] - rest[stretch[:, 1]], axis=1)
+                                    .astype(np.float32))
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, positions: np.ndarray | None = None) -> None:
+        """All cloths to `positions` ((N,3) or (B,N,3); default the flat rest pose), at rest, released."""
+        x = self.garment.rest_positions if positions is None else positions
+        self.set_state(x)
+
+    def set_state(self, positions: np.ndarray, velocities: np.ndarray | None = None) -> None:
+        """Set every cloth's positions (and velocities, default zero); grippers are released."""
+        x = self._batched(positions, "positions")
+        v = np.zeros_like(x) if velocities is None else self._batched(velocities, "velocities")
+        self.x.from_numpy(x)
+        self.v.from_numpy(v)
+        self.x_prev.from_numpy(x)
+        self.w.from_numpy(np.broadcast_to(self.inv_mass0, (self.batch, self.n_particles)).copy())
+        self.grip.fill(NO_GRIPPER)
+        self.anchor.fill(NO_GRIPPER)
+        self.travel.fill(1e9)  # forces a neighbour search on the next substep
+        self.last_move.fill(0.0)
+
+    def _batched(self, a: np.ndarray, name: str) -> np.ndarray:
+        a = np.asarray(a, dtype=np.float32)
+        N, B = self.n_particles, self.batch
+        if a.shape == (N, 3):
+            a = np.broadcast_to(a, (B, N, 3))
+        if a.shape != (B, N, 3):
+            raise ValueError(f"{name} must have shape ({N}, 3) or ({B}, {N}, 3), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{name} contain NaN or inf")
+        return np.ascontiguousarray(a)
+
+    def positions(self) -> np.ndarray:
+        """(B, N, 3) particle positions, metres."""
+        return self.x.to_numpy()
+
+    def velocities(self) -> np.ndarray:
+        """(B, N, 3) particle velocities at the end of the last substep, m/s."""
+        return self.v.to_numpy()
+
+    def frame_speeds(self) -> np.ndarray:
+        """(B, N) distance each particle moved in the last frame / frame_dt, m/s."""
+        return np.linalg.norm(self.x.to_numpy() - self.x_frame.to_numpy(), axis=2) / self.config.frame_dt
+
+    # ------------------------------------------------------------- grippers
+    def grasp(self, gripper: int, points: np.ndarray, envs: np.ndarray | None = None) -> np.ndarray:
+        """Close `gripper` at `points` (B, 2 or 3): pinch the top layer within `grasp_radius` (xy).
+
+        The gripper takes the particles within the radius whose height is within one thickness of
+        the highest of them (a real gripper pinches the top), pins them (inverse mass 0) and carries
+        them rigidly from then on. Returns the number of particles taken per cloth (0: missed).
+        """
+        self._check_gripper(gripper)
+        points = np.asarray(points, dtype=np.float64).reshape(self.batch, -1)
+        envs = np.ones(self.batch, bool) if envs is None else np.asarray(envs, bool)
+        x, grip = self.x.to_numpy(), self.grip.to_numpy()
+        w = self.w.to_numpy()
+        offsets = self.grip_offset.to_numpy()
+        gripper_pos = self.gripper.to_numpy()
+        taken = np.zeros(self.batch, dtype=np.int64)
+        for b in np.flatnonzero(envs):
+            near = np.hypot(x[b, :, 0] - points[b, 0], x[b, :, 1] - points[b, 1]) < self.config.grasp_radius
+            near &= grip[b] == NO_GRIPPER
+            if not near.any():
+                continue
+            top = x[b, near, 2].max()
+            held = near & (x[b, :, 2] >= top - self.config.thickness)
+            centre = np.array([points[b, 0], points[b, 1], top], dtype=np.float32)
+            grip[b, held] = gripper
+            w[b, held] = 0.0
+            offsets[b, held] = x[b, held] - centre
+            gripper_pos[b, gripper] = centre
+            taken[b] = held.sum()
+        self.grip.from_numpy(grip)
+        self.w.from_numpy(w)
+        self.grip_offset.from_numpy(offsets)
+        self.gripper.from_numpy(gripper_pos)
+        self.gripper_target.from_numpy(gripper_pos)
+        self._compute_tethers((envs & (taken > 0)).astype(np.int32))
+        return taken
+
+    def move_gripper(self, gripper: int, targets: np.ndarray) -> None:
+        """Where `gripper` of each cloth (B, 3) is at the end of the next frame (linear in between)."""
+        self._check_gripper(gripper)
+        targets = np.asarray(targets, dtype=np.float32).reshape(self.batch, 3)
+        if not np.isfinite(targets).all():
+            raise ValueError("gripper targets contain NaN or inf")
+        t = self.gripper_target.to_numpy()
+        t[:, gripper] = targets
+        self.gripper_target.from_numpy(t)
+
+    def gripper_positions(self) -> np.ndarray:
+        return self.gripper.to_numpy()
+
+    def release(self, gripper: int, envs: np.ndarray | None = None) -> None:
+        """Open `gripper`: its particles get their mass back and keep the gripper's velocity."""
+        self._check_gripper(gripper)
+        envs = np.ones(self.batch, bool) if envs is None else np.asarray(envs, bool)
+        self._release(gripper, envs.astype(np.int32))
+        self._compute_tethers(envs.astype(np.int32))
+
+    @ti.kernel
+    def _release(self, gripper: ti.i32, envs: ti.types.ndarray()):
+        for b, i in ti.ndrange(self.batch, self.n_particles):
+            if envs[b] and self.grip[b, i] == gripper:
+                self.grip[b, i] = NO_GRIPPER
+                self.w[b, i] = self.w0[i]
+
+    @ti.kernel
+    def _compute_tethers(self, envs: ti.types.ndarray()):
+        """Rest-mesh distance from every particle to the nearest held one (Bellman-Ford sweeps
+        along the edges, forwards then backwards, until nothing changes)."""
+        for b in range(self.batch):
+            if envs[b]:
+                for i in range(self.n_particles):
+                    held = self.grip[b, i] != NO_GRIPPER
+                    self.anchor[b, i] = i if held else NO_GRIPPER
+                    self.anchor_dist[b, i] = 0.0 if held else 1e9
+                changed = True
+                while changed:
+                    changed = False
+                    for k in range(2 * self.edge.shape[0]):
+                        e = k if k < self.edge.shape[0] else 2 * self.edge.shape[0] - 1 - k
+                        i, j = self.edge[e][0], self.edge[e][1]
+                        via = self.anchor_dist[b, i] + self.edge_length[e]
+                        if via < self.anchor_dist[b, j] - 1e-7:
+                            self.anchor_dist[b, j] = via
+                            self.anchor[b, j] = self.anchor[b, i]
+                            changed = True
+                        via = self.anchor_dist[b, j] + self.edge_length[e]
+                        if via < self.anchor_dist[b, i] - 1e-7:
+                            self.anchor_dist[b, i] = via
+                            self.anchor[b, i] = self.anchor[b, j]
+                            changed = True
+
+    def _check_gripper(self, gripper: int) -> None:
+        if not 0 <= gripper < self.config.max_grippers:
+            raise ValueError(f"gripper must be in [0, {self.config.max_grippers}), got {gripper} "
+                             "(raise SimConfig.max_grippers for more)")
+
+    # ------------------------------------------------------------ stepping
+    def step(self, frames: int = 1, active: np.ndarray | None = None) -> None:
+        """Advance the cloths by `frames` frames: all of them, or those where `active` (B,) is true.
+
+        Raises ClothSimError, naming the environment, on NaN or blow-up.
+        """
+        if active is None:
+            self.active.fill(1)
+        else:
+            self.active.from_numpy(np.asarray(active, dtype=np.int32).reshape(self.batch))
+        for _ in range(frames):
+            self._begin_frame()
+            if self.solver == "serial":
+                self._frame_serial()
+            else:
+                self._frame_parallel()
+            self._end_frame()
+            self._check()
+
+    def settle(self, speed_threshold: float = 0.02, max_frames: int = 120, min_frames: int = 3) -> np.ndarray:
+        """Step each cloth until its fastest particle is slower than `speed_threshold` (m/s).
+
+        A settled cloth stops stepping while the others go on, so a cloth's result does not depend
+        on the rest of the batch. Returns the frames each cloth took.
+        """
+        frames = np.zeros(self.batch, dtype=np.int64)
+        active = np.ones(self.batch, dtype=bool)
+        for f in range(max_frames):
+            self.step(active=active)
+            frames += active
+            if f + 1 >= min_frames:
+                active &= self.max_speed() >= speed_threshold
+            if not active.any():
+                break
+        return frames
+
+    def max_speed(self) -> np.ndarray:
+        """(B,) speed of the fastest particle of each cloth after the last frame, m/s."""
+        return self.speed.to_numpy()
+
+    def _check(self) -> None:
+        bad = self.bad.to_numpy()
+        if bad.any():
+            b = int(np.flatnonzero(bad)[0])
+            raise ClothSimError(
+                f"environment {b}: cloth state became NaN or exploded (a particle faster than "
+                f"{self.config.blowup_speed} m/s); lower frame_dt or raise substeps, and check the "
+                "inputs (gripper targets, initial positions)")
+
+    @ti.kernel
+    def _begin_frame(self):
+        for b, i in self.x:
+            self.x_frame[b, i] = self.x[b, i]
+
+    @ti.kernel
+    def _end_frame(self):
+        """Gripper reaches its target; per-cloth NaN/blow-up flags and fastest particle, measured
+        over the whole frame (|x_end - x_start| / frame_dt): a particle resting on another layer
+        carries a velocity of about g dt inside a substep but does not move."""
+        for b, g in self.gripper:
+            self.gripper[b, g] = self.gripper_target[b, g]
+        for b in range(self.batch):
+            self.speed[b] = 0.0
+            self.bad[b] = 0
+        for b, i in self.x:
+            s2 = self.v[b, i].norm_sqr()
+            finite = not (ti.math.isnan(s2) or ti.math.isinf(s2) or ti.math.isnan(self.x[b, i].sum()))
+            if not finite or s2 > self.config.blowup_speed ** 2:
+                self.bad[b] = 1
+            elif self.active[b]:
+                ti.atomic_max(self.speed[b], (self.x[b, i] - self.x_frame[b, i]).norm() / self.config.frame_dt)
+
+    # ---------------------------------------------------------- the stages
+    @ti.func
+    def predict(self, b, i, dt, t):
+        """v <- (v + g dt) * (1 - damping dt), |v| <= max_speed;  x_prev <- x;  x <- x + v dt.
+        A grasped particle instead moves rigidly with its gripper, interpolated at substep time t."""
+        self.x_prev[b, i] = self.x[b, i]
+        g = self.grip[b, i]
+        if g == NO_GRIPPER:
+            v = self.v[b, i]
+            v.z -= GRAVITY * dt
+            v *= ti.max(0.0, 1.0 - self.config.damping * dt)
+            speed = v.norm()
+            if speed > self.config.max_speed:
+                v *= self.config.max_speed / speed
+            self.v[b, i] = v
+            self.x[b, i] = self.x[b, i] + v * dt
+        else:
+            p = self.gripper[b, g] + t * (self.gripper_target[b, g] - self.gripper[b, g])
+            self.x[b, i] = p + self.grip_offset[b, i]
+
+    @ti.func
+    def solve_distance(self, b, c, dt, iteration):
+        """XPBD distance constraint C = |x_i - x_j| - L (stretch or bending, per compliance alpha):
+        dlambda = (-C - alpha~ lambda) / (w_i + w_j + alpha~),  alpha~ = alpha / dt^2,
+        x_i += w_i dlambda n,  x_j -= w_j dlambda n,  n = (x_i - x_j) / |x_i - x_j|."""
+        i, j = self.pair[c][0], self.pair[c][1]
+        wi, wj = self.w[b, i], self.w[b, j]
+        d = self.x[b, i] - self.x[b, j]
+        length = d.norm()
+        alpha = self.alpha[c] / (dt * dt)
+        if wi + wj > 0.0 and length > 1e-9:
+            lam = 0.0
+            if ti.static(self.config.iterations > 1):
+                if iteration > 0:
+                    lam = self.lagrange[b, c]
+            dlam = (-(length - self.rest_length[c]) - alpha * lam) / (wi + wj + alpha)
+            n = d / length
+            self.x[b, i] = self.x[b, i] + wi * dlam * n
+            self.x[b, j] = self.x[b, j] - wj * dlam * n
+            if ti.static(self.config.iterations > 1):
+                self.lagrange[b, c] = lam + dlam
+
+    @ti.func
+    def solve_tether(self, b, i):
+        """Long-range attachment (Kim et al. 2012) while the cloth is held: a particle stays within
+        its rest-mesh distance L of the nearest held particle a, |x_i - x_a| <= L (one-sided)."""
+        a = self.anchor[b, i]
+        if a != NO_GRIPPER and self.w[b, i] > 0.0:
+            d = self.x[b, i] - self.x[b, a]
+            length = d.norm()
+            if length > self.anchor_dist[b, i]:
+                self.x[b, i] = self.x[b, a] + d * (self.anchor_dist[b, i] / length)
+
+    @ti.func
+    def cell_of(self, p):
+        return ti.floor(p / self.config.neighbor_radius, ti.i32)
+
+    @ti.func
+    def hash_cell(self, c):
+        h = (c.x * 92837111) ^ (c.y * 689287499) ^ (c.z * 283923481)
+        return h & (self.hash_size - 1)
+
+    @ti.func
+    def build_hash(self, b):
+        """Counting sort of cloth b's particles into hashed cells of side `neighbor_radius` (serial)."""
+        H = self.hash_size
+        for h in range(H + 1):
+            self.cell_start[b, h] = 0
+        for i in range(self.n_particles):
+            h = self.hash_cell(self.cell_of(self.x[b, i]))
+            self.cell_start[b, h] = self.cell_start[b, h] + 1
+        total = 0
+        for h in range(H):
+            total += self.cell_start[b, h]
+            self.cell_start[b, h] = total
+        self.cell_start[b, H] = total
+        for i in range(self.n_particles):
+            h = self.hash_cell(self.cell_of(self.x[b, i]))
+            k = self.cell_start[b, h] - 1
+            self.cell_start[b, h] = k
+            self.cell_entries[b, k] = i
+
+    @ti.func
+    def find_neighbors(self, b, i):
+        """Particle i's list: every j != i within `neighbor_radius`, from the 27 cells around it."""
+        r2 = self.config.neighbor_radius ** 2
+        ci = self.cell_of(self.x[b, i])
+        count = 0
+        for o in range(27):
+            h = self.hash_cell(ci + ti.Vector([o % 3 - 1, o // 3 % 3 - 1, o // 9 - 1]))
+            for k in range(self.cell_start[b, h], self.cell_start[b, h + 1]):
+                j = self.cell_entries[b, k]
+                if j != i and count < self.config.max_neighbors:
+                    if (self.x[b, i] - self.x[b, j]).norm_sqr() < r2:
+                        self.neighbors[b, i, count] = j
+                        count += 1
+        self.neighbor_count[b, i] = count
+
+    @ti.func
+    def contact_correction(self, b, i, j):
+        """Push particles i and j apart to d_min = min(thickness, rest distance), so rest neighbours
+        are left alone and pairs already stretched beyond their rest distance are skipped.
+        The part of the overlap that existed at the substep start moves x_prev too, so resolving
+        an old overlap adds no velocity (pre-stabilisation, Macklin et al. 2014): stacked layers
+        rest instead of jittering. Returns the corrections (dx_i, dx_j, dprev_i, dprev_j)."""
+        d = self.x[b, i] - self.x[b, j]
+        dist2 = d.norm_sqr()
+        h = self.config.thickness
+        zero = ti.Vector([0.0, 0.0, 0.0])
+        di, dj, pi, pj = zero, zero, zero, zero
+        wi, wj = self.w[b, i], self.w[b, j]
+        if dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
+            rest2 = (self.rest[i] - self.rest[j]).norm_sqr()
+            if dist2 < rest2:
+                dist = ti.sqrt(dist2)
+                n = d / dist
+                min_dist = ti.min(h, ti.sqrt(rest2))
+                old_overlap = ti.max(0.0, min_dist - (self.x_prev[b, i] - self.x_prev[b, j]).norm())
+                old_overlap = ti.min(old_overlap, min_dist - dist)
+                share_i, share_j = wi / (wi + wj), wj / (wi + wj)
+                di = share_i * (min_dist - dist) * n
+                dj = -share_j * (min_dist - dist) * n
+                pi = share_i * old_overlap * n
+                pj = -share_j * old_overlap * n
+                # friction: damp the tangential relative motion of the pair during this substep
+                rel = (self.x[b, i] - self.x_prev[b, i]) - (self.x[b, j] - self.x_prev[b, j])
+                tangential = rel - rel.dot(n) * n
+                di -= self.config.self_friction * share_i * tangential
+                dj += self.config.self_friction * share_j * tangential
+        return di, dj, pi, pj
+
+    @ti.func
+    def self_collide_gs(self, b, i):
+        """Gauss-Seidel: resolve each pair (i, j > i) of particle i's neighbour list in place."""
+        for k in range(self.neighbor_count[b, i]):
+            j = self.neighbors[b, i, k]
+            if j > i:
+                di, dj, pi, pj = self.contact_correction(b, i, j)
+                self.x[b, i] = self.x[b, i] + di
+                self.x[b, j] = self.x[b, j] + dj
+                self.x_prev[b, i] = self.x_prev[b, i] + pi
+                self.x_prev[b, j] = self.x_prev[b, j] + pj
+
+    @ti.func
+    def self_collide_gather(self, b, i):
+        """Jacobi: particle i averages its own corrections over its pairs (a gather, no scatter)."""
+        total = ti.Vector([0.0, 0.0, 0.0])
+        total_prev = ti.Vector([0.0, 0.0, 0.0])
+        count = 0
+        for k in range(self.neighbor_count[b, i]):
+            di, _, pi, _ = self.contact_correction(b, i, self.neighbors[b, i, k])
+            if di.norm_sqr() > 0.0:
+                total += di
+                total_prev += pi
+                count += 1
+        self.dx[b, i] = total / ti.max(count, 1)
+        self.dx_prev[b, i] = total_prev / ti.max(count, 1)
+
+    @ti.func
+    def lists_expired(self, b):
+        """Lists stay valid while no pair can have closed the margin: 2 x (motion so far + next)."""
+        return 2.0 * (self.travel[b] + self.last_move[b]) > self.config.neighbor_margin * self.config.thickness
+
+    @ti.func
+    def collide_ground(self, b, i):
+        """Table z >= 0 with Coulomb friction on the substep's tangential motion t:
+        depth = -z; static if |t| < mu_s depth (t removed), else t shrinks by mu_k depth."""
+        p = self.x[b, i]
+        if p.z < 0.0 and self.w[b, i] > 0.0:
+            depth = -p.z
+            p.z = 0.0
+            t = ti.Vector([p.x - self.x_prev[b, i].x, p.y - self.x_prev[b, i].y])
+            slide = t.norm()
+            if slide < self.config.static_friction * depth:
+                t = ti.Vector([0.0, 0.0])
+            else:
+                t *= ti.min(self.config.kinetic_friction * depth / slide, 1.0)
+            p.x -= t.x
+            p.y -= t.y
+            self.x[b, i] = p
+
+    @ti.func
+    def update_velocity(self, b, i, dt):
+        """v = (x - x_prev) / dt; returns the particle's motion |x - x_prev| in this substep."""
+        move = self.x[b, i] - self.x_prev[b, i]
+        self.v[b, i] = move / dt
+        return move.norm()
+
+    # ------------------------------------------------------ serial (CPU) frame
+    @ti.kernel
+    def _frame_serial(self):
+        """One frame: cloths in parallel, each cloth's substeps and sweeps serial (Gauss-Seidel)."""
+        dt = self.config.dt
+        for b in range(self.batch):
+            if self.active[b]:
+                for s in range(self.config.substeps):
+                    t = (s + 1.0) / self.config.substeps
+                    for i in range(self.n_particles):
+                        self.predict(b, i, dt, t)
+                    for it in range(self.config.iterations):
+                        for c in range(self.n_constraints):
+                            self.solve_distance(b, c, dt, it)
+                    for i in range(self.n_particles):
+                        self.solve_tether(b, i)
+                    if ti.static(self.config.self_collision):
+                        if self.lists_expired(b):
+                            self.build_hash(b)
+                            for i in range(self.n_particles):
+                                self.find_neighbors(b, i)
+                            self.travel[b] = 0.0
+                        for i in range(self.n_particles):
+                            if self.w[b, i] > 0.0:
+                                self.self_collide_gs(b, i)
+                    for i in range(self.n_particles):
+                        self.collide_ground(b, i)
+                    fastest = 0.0
+                    for i in range(self.n_particles):
+                        fastest = ti.max(fastest, self.update_velocity(b, i, dt))
+                    self.last_move[b] = fastest
+                    self.travel[b] += fastest
+
+    # ---------------------------------------------------- parallel (GPU) frame
+    def _frame_parallel(self):
+        for s in range(self.config.substeps):
+            self._predict_all((s + 1.0) / self.config.substeps)
+            for it in range(self.config.iterations):
+                for c in range(len(self.color_offsets) - 1):
+                    self._solve_color(self.color_offsets[c], self.color_offsets[c + 1], it)
+            self._solve_tethers_all()
+            if self.config.self_collision:
+                self._refresh_neighbors_all()
+                self._self_collide_all()
+            self._finish_substep()
+
+    @ti.kernel
+    def _predict_all(self, t: ti.f32):
+        for b, i in self.x:
+            if self.active[b]:
+                self.predict(b, i, self.config.dt, t)
+
+    @ti.kernel
+    def _solve_color(self, start: ti.i32, end: ti.i32, it: ti.i32):
+        for b, c in ti.ndrange(self.batch, (start, end)):
+            if self.active[b]:
+                self.solve_distance(b, c, self.config.dt, it)
+
+    @ti.kernel
+    def _solve_tethers_all(self):
+        for b, i in self.x:
+            if self.active[b]:
+                self.solve_tether(b, i)
+
+    @ti.kernel
+    def _refresh_neighbors_all(self):
+        for b in range(self.batch):
+            if self.active[b] and self.lists_expired(b):
+                self.build_hash(b)
+        for b, i in self.x:
+            if self.active[b] and self.lists_expired(b):
+                self.find_neighbors(b, i)
+        for b in range(self.batch):
+            if self.active[b] and self.lists_expired(b):
+                self.travel[b] = 0.0
+
+    @ti.kernel
+    def _self_collide_all(self):
+        for b, i in self.x:
+            if self.active[b] and self.w[b, i] > 0.0:
+                self.self_collide_gather(b, i)
+        for b, i in self.x:
+            if self.active[b]:
+                self.x[b, i] = self.x[b, i] + self.dx[b, i]
+                self.x_prev[b, i] = self.x_prev[b, i] + self.dx_prev[b, i]
+                self.dx[b, i] = ti.Vector([0.0, 0.0, 0.0])
+                self.dx_prev[b, i] = ti.Vector([0.0, 0.0, 0.0])
+
+    @ti.kernel
+    def _finish_substep(self):
+        for b in range(self.batch):
+            if self.active[b]:
+                self.last_move[b] = 0.0
+        for b, i in self.x:
+            if self.active[b]:
+                self.collide_ground(b, i)
+                ti.atomic_max(self.last_move[b], self.update_velocity(b, i, self.config.dt))
+        for b in range(self.batch):
+            if self.active[b]:
+                self.travel[b] += self.last_move[b]
+
+    # ------------------------------------------------------------ measures
+    def edge_strain(self) -> np.ndarray:
+        """(B,) largest relative stretch |x_i - x_j| / L - 1 over the mesh edges."""
+        x = self.positions()
+        e = self.garment.edges()
+        rest = np.linalg.norm(self.garment.rest_positions[e[:, 0]] - self.garment.rest_positions[e[:, 1]], axis=1)
+        length = np.linalg.norm(x[:, e[:, 0]] - x[:, e[:, 1]], axis=2)
+        return (length / rest - 1.0).max(axis=1)
+
+    def replace(self, **changes) -> SimConfig:
+        return dataclasses.replace(self.config, **changes)

@@ -1,0 +1,209 @@
+"""Physics invariants of the XPBD cloth simulator, on coarse garments so that the suite stays fast."""
+import numpy as np
+import pytest
+
+from taichi_cloth.garments import CATEGORIES, make_garment
+from taichi_cloth.primitive import pick_and_place
+from taichi_cloth.render import Renderer, flat_area
+from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig
+
+COARSE = 0.03   # m particle spacing for tests
+CFG = SimConfig()
+
+
+@pytest.fixture(scope="module")
+def towel():
+    return make_garment("towel", seed=0, spacing=COARSE)
+
+
+@pytest.fixture(scope="module")
+def towel_sim(towel):
+    return ClothSim(towel, batch=1, config=CFG)
+
+
+def lifted(garment, height):
+    x = garment.rest_positions.copy()
+    x[:, 2] += height
+    return x
+
+
+def non_neighbour_min_distance(garment, x, thickness):
+    """Smallest distance between particles whose rest distance is at least `thickness`."""
+    rest = garment.rest_positions
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    far_at_rest = np.linalg.norm(rest[:, None] - rest[None], axis=2) >= thickness
+    return d[far_at_rest].min()
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_drop_settles_on_table(category):
+    garment = make_garment(category, seed=1, spacing=COARSE)
+    sim = ClothSim(garment, batch=1, config=CFG)
+    sim.reset(lifted(garment, 0.3))
+    sim.step(40)
+    frames = sim.settle(max_frames=120)
+    x = sim.positions()[0]
+    assert np.isfinite(x).all()
+    assert x[:, 2].min() > -1e-3, "a particle sank below the table"
+    assert x[:, 2].max() <= 3 * CFG.thickness, f"flat drop ended {x[:, 2].max():.4f} m high"
+    speed = sim.frame_speeds()[0]
+    print(f"{category}: settle frames {frames[0]}, speed mean {speed.mean():.4f} max {speed.max():.4f} m/s")
+    assert speed.mean() < 0.01, "the cloth is still moving as a whole"
+    assert non_neighbour_min_distance(garment, x, CFG.thickness) > 0.5 * CFG.thickness
+
+
+def test_hanging_strain(towel, towel_sim):
+    sim = towel_sim
+    sim.reset(lifted(towel, 0.8))
+    corner = int(np.argmin(towel.rest_positions[:, 0] + towel.rest_positions[:, 1]))
+    p = sim.positions()[0, corner]
+    assert sim.grasp(0, p[None, :2])[0] >= 1
+    sim.move_gripper(0, sim.gripper_positions()[:, 0])
+    sim.step(120)
+    strain = float(sim.edge_strain()[0])
+    print(f"hanging 2 s from a corner: max edge strain {strain:.3f}")
+    assert strain <= 0.10
+    assert sim.positions()[0, :, 2].min() > 0.0, "a 0.5 m towel hung 0.8 m up must not touch the table"
+
+
+def test_crumpled_drop_keeps_layers_apart():
+    garment = make_garment("shirt", seed=2, spacing=COARSE)
+    sim = ClothSim(garment, batch=1, config=CFG)
+    sim.grasp(0, np.array([[0.0, 0.0]]))
+    start = sim.gripper_positions()[0, 0]
+    for k in range(30):
+        sim.move_gripper(0, (start + [0.0, 0.0, 0.6 * (k + 1) / 30])[None])
+        sim.step()
+    sim.step(20)
+    sim.release(0)
+    sim.step(60)
+    x = sim.positions()[0]
+    gap = non_neighbour_min_distance(garment, x, CFG.thickness)
+    print(f"closest non-neighbours after a crumpled drop: {gap * 1000:.1f} mm")
+    assert gap > 0.5 * CFG.thickness
+    assert x[:, 2].min() > -1e-3
+
+
+def test_resting_cloth_does_not_drift(towel, towel_sim):
+    sim = towel_sim
+    sim.reset()
+    sim.step(120)
+    drift = np.abs(sim.positions()[0] - towel.rest_positions).max()
+    assert drift < 1e-3, f"drifted {drift * 1000:.2f} mm in 2 s"
+
+
+def test_sliding_cloth_stops(towel, towel_sim):
+    sim = towel_sim
+    v = np.zeros((towel.n_particles, 3), np.float32)
+    v[:, 0] = 0.5
+    sim.set_state(towel.rest_positions, v)
+    sim.step(60)
+    moved = sim.positions()[0, :, 0].mean() - towel.rest_positions[:, 0].mean()
+    assert np.abs(sim.velocities()).max() < 0.01, "still sliding after 1 s"
+    # Coulomb: v^2 / (2 mu_k g) = 2.1 cm; allow for the static phase and the first substeps
+    assert 0.005 < moved < 0.05
+
+
+def test_grasp_follows_gripper_and_place(towel, towel_sim):
+    sim = towel_sim
+    sim.reset()
+    pick = np.array([[0.1, 0.05]])
+    assert sim.grasp(0, pick)[0] >= 1
+    held = sim.grip.to_numpy()[0] == 0
+    offsets = sim.positions()[0, held] - sim.gripper_positions()[0, 0]
+    target = sim.gripper_positions()[0, 0]
+    for k in range(30):
+        target = target + np.array([0.004, 0.0, 0.008])
+        sim.move_gripper(0, target[None])
+        sim.step()
+        error = np.abs(sim.positions()[0, held] - (target + offsets)).max()
+        assert error < 1e-3
+    sim.reset()
+    place = np.array([[-0.15, -0.05]])
+    nearest = int(np.argmin(np.linalg.norm(sim.positions()[0, :, :2] - pick, axis=1)))
+    result = pick_and_place(sim, pick, place)
+    assert result["grasped"][0]
+    landed = sim.positions()[0, nearest, :2]
+    assert np.linalg.norm(landed - place[0]) < 0.02, f"grasped point landed {landed} for place {place[0]}"
+
+
+def test_pick_on_empty_table_changes_nothing(towel, towel_sim):
+    sim = towel_sim
+    sim.reset()
+    before = sim.positions()
+    result = pick_and_place(sim, np.array([[0.6, 0.6]]), np.array([[0.0, 0.0]]))
+    assert not result["grasped"][0] and result["frames"][0] == 0
+    np.testing.assert_array_equal(sim.positions(), before)
+
+
+def test_deterministic_and_batch_independent(towel):
+    config = SimConfig()
+    batch = ClothSim(towel, batch=2, config=config)
+    alone = ClothSim(towel, batch=1, config=config)
+    starts = np.stack([lifted(towel, 0.2), lifted(towel, 0.1)])
+    picks, places = np.array([[0.0, 0.0], [0.1, 0.1]]), np.array([[0.2, 0.0], [-0.1, 0.0]])
+    batch.reset(starts)
+    pick_and_place(batch, picks, places)
+    for b in range(2):
+        alone.reset(starts[b])
+        pick_and_place(alone, picks[b:b + 1], places[b:b + 1])
+        np.testing.assert_array_equal(batch.positions()[b], alone.positions()[0])
+    first = batch.positions()
+    batch.reset(starts)
+    pick_and_place(batch, picks, places)
+    np.testing.assert_array_equal(batch.positions(), first)
+
+
+def test_parallel_solver_same_physics(towel):
+    sim = ClothSim(towel, batch=2, config=CFG, solver="parallel")
+    sim.reset(lifted(towel, 0.3))
+    sim.step(40)
+    sim.settle(max_frames=120)
+    x = sim.positions()
+    assert np.isfinite(x).all() and x[..., 2].min() > -1e-3 and x[..., 2].max() < 3 * CFG.thickness
+    np.testing.assert_array_equal(x[0], x[1])
+
+
+def test_nan_raises_with_env_index(towel):
+    sim = ClothSim(towel, batch=3, config=CFG)
+    with pytest.raises(ValueError, match="NaN"):
+        sim.reset(np.full((towel.n_particles, 3), np.nan))
+    x = sim.x.to_numpy()
+    x[2, 0] = np.nan
+    sim.x.from_numpy(x)
+    with pytest.raises(ClothSimError, match="environment 2"):
+        sim.step()
+
+
+def test_bad_inputs(towel, towel_sim):
+    with pytest.raises(ValueError, match="shape"):
+        towel_sim.reset(np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="gripper"):
+        towel_sim.grasp(7, np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        towel_sim.move_gripper(0, np.array([[np.nan, 0.0, 0.0]]))
+
+
+def test_render_mask_matches_coverage(towel_sim):
+    garment = make_garment("shirt", seed=3, spacing=COARSE)
+    sim = ClothSim(garment, batch=1, config=CFG)
+    sim.reset(lifted(garment, 0.2))
+    sim.step(30)
+    sim.settle()
+    renderer = Renderer(garment.faces, garment.n_particles, batch=1, resolution=128)
+    area = flat_area(garment.rest_positions, garment.faces)
+    coverage = renderer.coverage(sim.x, area)[0]
+    mask_area = renderer.render(sim.x)["mask"][0].sum() * renderer.camera.pixel_size ** 2
+    assert abs(mask_area - coverage * area) < 0.03 * coverage * area
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_flat_garment_coverage_is_one(category):
+    garment = make_garment(category, seed=4)
+    renderer = Renderer(garment.faces, garment.n_particles, batch=1)
+    area = flat_area(garment.rest_positions, garment.faces)
+    assert renderer.coverage(garment.rest_positions, area)[0] == pytest.approx(1.0, abs=0.01)
+    # moved and turned inside the workspace
+    c, s = np.cos(0.7), np.sin(0.7)
+    x = garment.rest_positions @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]], np.float32) + [0.1, -0.08, 0]
+    assert renderer.coverage(x, area)[0] == pytest.approx(1.0, abs=0.01)
