@@ -9,8 +9,8 @@ outline side tagged *open* (neck, hems, cuffs, leg ends...) or *closed* (a sewn 
              ->  front copy (z = gap) and back copy (z = 0) of that 2-D mesh, stitched together:
                  outline vertices on closed sides are shared by both layers (z = gap / 2).
 
-Everything here is plain numpy (and a little pure Python for the triangulation), so the module
-imports without Taichi. Garments are deterministic: the same (category, seed, spacing) gives
+Everything here is plain numpy (and a little pure Python for the triangulation); this module
+never imports Taichi. Garments are deterministic: the same (category, seed, spacing) gives
 bit-identical arrays.
 
 Run ``python -m taichi_cloth.garments --out assets/garments`` to write the nominal garments as
@@ -32,6 +32,7 @@ DEFAULT_SPACING = 0.015    # metres between neighbouring particles
 DEFAULT_LAYER_GAP = 0.012  # metres between front and back layer in the flat rest pose
 
 LAYER_BACK, LAYER_FRONT, LAYER_SEAM = 0, 1, 2
+MIN_SPACING, MAX_SPACING = 0.003, 0.05  # m; finer is slow, coarser cannot resolve a cuff
 
 MAX_EXTENT = 1.0           # m; a garment larger than this (x or y) is scaled down to fit
 LENGTH_JITTER = 0.10       # randomised lengths vary by up to +-10 % of nominal ...
@@ -46,6 +47,10 @@ MAX_REPAIR_ROUNDS = 20     # rounds of fixing the triangulation before giving up
 
 # Nominal proportions in metres (CLOTH3D garments scaled by 0.8 are a bit smaller than real
 # ones). Names ending in "_deg" are angles and are neither scaled nor jittered relatively.
+# Vertical lengths count from the shoulder line (tops) or the waist (pants, skirt):
+# body_length/length to the hem (jumpsuit: to the crotch), rise to the crotch, leg_length to
+# the leg ends, inseam_length from crotch to leg ends. Sleeves: sleeve_length along the top
+# edge, sleeve_width across the cuff; a dress with sleeve_length 0 is sleeveless.
 NOMINAL_PARAMS: dict[str, dict[str, float]] = {
     "shirt": {
         "body_width": 0.42, "body_length": 0.62, "neck_width": 0.17, "neck_depth": 0.07,
@@ -60,7 +65,7 @@ NOMINAL_PARAMS: dict[str, dict[str, float]] = {
         "body_width": 0.40, "body_length": 0.46, "neck_width": 0.16, "neck_depth": 0.06,
         "shoulder_drop": 0.03, "armhole_depth": 0.18, "sleeve_length": 0.26,
         "sleeve_width": 0.10, "sleeve_angle_deg": 25.0, "hip_width": 0.42,
-        "leg_length": 0.44, "hem_width": 0.15, "inseam_angle_deg": 14.0,
+        "inseam_length": 0.44, "hem_width": 0.15, "inseam_angle_deg": 14.0,
     },
     "skirt": {"waist_width": 0.36, "hem_width": 0.62, "length": 0.55},
     "dress": {
@@ -85,7 +90,8 @@ class Garment:
     Two-layer garments: back layer at z = 0 (layer 0), front layer at z = layer_gap (layer 1),
     vertices shared by both layers along closed seams at z = layer_gap / 2 (layer 2).
     Single-layer garments (towel, square, loaded OBJ) have layer 1 everywhere and lie at z = 0.
-    Every face is counter-clockwise seen from +z, in both layers.
+    Every face is counter-clockwise seen from +z, in both layers. Generated two-layer garments
+    list back-layer particles first, then the front layer, then the seam.
     """
 
     category: str
@@ -112,6 +118,7 @@ class Garment:
         object.__setattr__(self, "faces", faces)
         object.__setattr__(self, "layer", layer)
         object.__setattr__(self, "spacing", float(self.spacing))
+        object.__setattr__(self, "params", dict(self.params))
         object.__setattr__(self, "seed", int(self.seed))
 
     @property
@@ -148,7 +155,7 @@ class Garment:
         for a, b in boundary.tolist():
             if (a, b) in used:
                 continue
-            loop, previous, current = [a], a, b
+            loop, current = [a], b
             used.add((a, b))
             while current != a:
                 loop.append(current)
@@ -157,7 +164,7 @@ class Garment:
                 if following is None:  # an open chain (only in odd meshes): stop here
                     break
                 used.add((min(current, following), max(current, following)))
-                previous, current = current, following
+                current = following
             loops.append(np.array(loop, dtype=np.int32))
         return loops
 
@@ -204,10 +211,11 @@ def _cross_2d(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def make_garment(category: str, seed: int = 0, spacing: float = DEFAULT_SPACING,
                  randomize: bool = True, layer_gap: float = DEFAULT_LAYER_GAP) -> Garment:
-    """A garment of `category`, proportions drawn from `seed` (nominal if not `randomize`)."""
+    """A garment of `category`, proportions drawn from `seed` (nominal if not `randomize`),
+    with particles about `spacing` metres apart (the towel is a regular grid)."""
     category = _check_category(category)
-    if not 0.002 <= spacing <= 0.05:
-        raise ValueError(f"spacing must lie in [0.002, 0.05] m, got {spacing}")
+    if not MIN_SPACING <= spacing <= MAX_SPACING:
+        raise ValueError(f"spacing must lie in [{MIN_SPACING}, {MAX_SPACING}] m, got {spacing}")
     if layer_gap < 0:
         raise ValueError(f"layer_gap must be >= 0, got {layer_gap}")
     params = garment_params(category, seed, randomize)
@@ -289,7 +297,7 @@ def _shrink_to_fit(category: str, params: dict[str, float]) -> dict[str, float]:
 # Outlines
 # --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Outline:
     """A closed CCW polygon made of sides, each a polyline from one corner to the next.
 
@@ -356,12 +364,14 @@ def _top_half(p: dict[str, float]) -> list[Side]:
             ("sleeve_bottom", _line(cuff_bottom, armpit), False)]
 
 
-def _legs_half(hip: np.ndarray, crotch_y: float, p: dict[str, float]) -> list[Side]:
-    """Right leg from the hip point down to the hem and up the inseam to the crotch (x = 0)."""
-    hem_y = crotch_y - p["leg_length"]
-    inner_x = p["leg_length"] * math.tan(math.radians(p["inseam_angle_deg"]))
+def _legs_half(hip: np.ndarray, crotch_y: float, hem_y: float, p: dict[str, float]
+               ) -> list[Side]:
+    """Right leg from the hip point down to the hem and up the inseam to the crotch (x = 0).
+    The inseam leans out by `inseam_angle_deg`, which keeps the crotch from being a spike."""
+    inner_x = (crotch_y - hem_y) * math.tan(math.radians(p["inseam_angle_deg"]))
     outer_hem, inner_hem = (inner_x + p["hem_width"], hem_y), (inner_x, hem_y)
-    return [("outseam", _line(hip, outer_hem), False), ("leg_end", _line(outer_hem, inner_hem), True),
+    return [("outseam", _line(hip, outer_hem), False),
+            ("leg_end", _line(outer_hem, inner_hem), True),
             ("inseam", _line(inner_hem, (0.0, crotch_y)), False)]
 
 
@@ -374,16 +384,15 @@ def _shirt_half(p: dict[str, float]) -> list[Side]:
 
 def _pants_half(p: dict[str, float]) -> list[Side]:
     waist, hip = (p["waist_width"] / 2, 0.0), np.array([p["hip_width"] / 2, -p["hip_depth"]])
-    legs_p = dict(p, leg_length=p["leg_length"] - p["rise"])  # leg_length counts from the waist
     return [("waist", _line((0.0, 0.0), waist), True), ("hip", _line(waist, hip), False)] + \
-        _legs_half(hip, -p["rise"], legs_p)
+        _legs_half(hip, -p["rise"], -p["leg_length"], p)
 
 
 def _jumpsuit_half(p: dict[str, float]) -> list[Side]:
     top = _top_half(p)
     hip = np.array([p["hip_width"] / 2, -p["body_length"]])
     return top + [("side", _line(top[-1][1][-1], hip), False)] + \
-        _legs_half(hip, -p["body_length"], p)
+        _legs_half(hip, -p["body_length"], -p["body_length"] - p["inseam_length"], p)
 
 
 def _skirt_half(p: dict[str, float]) -> list[Side]:
@@ -610,8 +619,9 @@ class _Delaunay:
         ax, ay = self.x[a] - px, self.y[a] - py
         bx, by = self.x[b] - px, self.y[b] - py
         cx, cy = self.x[c] - px, self.y[c] - py
-        return ((ax * ax + ay * ay) * (bx * cy - cx * by) + (bx * bx + by * by) * (cx * ay - ax * cy)
-                + (cx * cx + cy * cy) * (ax * by - bx * ay)) > 0.0
+        a_lift, b_lift, c_lift = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+        return (a_lift * (bx * cy - cx * by) + b_lift * (cx * ay - ax * cy)
+                + c_lift * (ax * by - bx * ay)) > 0.0
 
     def _locate(self, px: float, py: float) -> int:
         """The triangle containing p, found by walking towards p from the last one made."""
@@ -624,6 +634,8 @@ class _Delaunay:
                     break
             else:
                 return t
+            if t < 0:
+                raise RuntimeError("point lies outside the triangulation")
         raise RuntimeError("point location did not converge")
 
     def insert(self, px: float, py: float) -> int:
@@ -748,9 +760,15 @@ def save_obj(garment: Garment, path: str | Path) -> None:
     lines = [f"# taichi-cloth garment '{garment.category}', seed {garment.seed}, "
              f"spacing {garment.spacing:g} m",
              f"# {garment.n_particles} vertices, {len(garment.faces)} triangles"]
-    lines += [f"v {x:.7g} {y:.7g} {z:.7g}" for x, y, z in garment.rest_positions.tolist()]
+    lines += ["v " + " ".join(map(_obj_number, xyz)) for xyz in garment.rest_positions.tolist()]
     lines += [f"f {a} {b} {c}" for a, b, c in (garment.faces + 1).tolist()]
     path.write_text("\n".join(lines) + "\n")
+
+
+def _obj_number(x: float) -> str:
+    """A coordinate with 0.1 micrometre resolution, without trailing zeros: 0.0125, -0.3, 0."""
+    text = f"{x:.7f}".rstrip("0").rstrip(".")
+    return "0" if text in ("-0", "") else text
 
 
 def load_obj(path: str | Path, category: str = "custom") -> Garment:
@@ -819,12 +837,18 @@ def load_obj(path: str | Path, category: str = "custom") -> Garment:
 # Command line
 # --------------------------------------------------------------------------------------------
 
+ASSET_SPACING = 0.02  # m; the shipped OBJ files are a little coarser than DEFAULT_SPACING
+
+
 def main(argv: Sequence[str] | None = None) -> None:
+    """Write the nominal (not randomised) garment of every category as <out>/<category>.obj."""
     parser = argparse.ArgumentParser(description="Write the nominal garments as OBJ files.")
     parser.add_argument("--out", type=Path, default=Path("assets/garments"),
                         help="output folder (default: assets/garments)")
-    parser.add_argument("--spacing", type=float, default=DEFAULT_SPACING,
-                        help=f"particle spacing in metres (default: {DEFAULT_SPACING})")
+    parser.add_argument("--spacing", type=float, default=ASSET_SPACING,
+                        help=f"particle spacing in metres (default: {ASSET_SPACING}, which keeps "
+                             f"all files together under 1 MB; the library default is "
+                             f"{DEFAULT_SPACING})")
     args = parser.parse_args(argv)
     for category in CATEGORIES:
         garment = make_garment(category, spacing=args.spacing, randomize=False)

@@ -49,8 +49,8 @@ class SimConfig:
     static_friction: float = 0.8       # Coulomb mu_s against the table
     kinetic_friction: float = 0.6      # Coulomb mu_k against the table
     max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
-    neighbor_margin: float = 0.5       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
-    max_neighbors: int = 48            # neighbour list capacity per particle
+    neighbor_margin: float = 1.0       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
+    max_neighbors: int = 64            # neighbour list capacity per particle
     grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
     max_grippers: int = 2              # grippers per cloth
     blowup_speed: float = 50.0         # m/s; a faster particle (or a NaN) raises ClothSimError
@@ -177,8 +177,13 @@ class ClothSim:
         K = config.max_neighbors if config.self_collision else 1
         self.neighbors = ti.field(ti.i32, shape=(B, N, K))
         self.neighbor_count = ti.field(ti.i32, shape=(B, N))
-        self.travel = ti.field(ti.f32, shape=B)         # largest motion since the lists were built
-        self.last_move = ti.field(ti.f32, shape=B)      # largest motion in the last substep
+        # Neighbour lists stay valid while no pair can have closed the margin. For any reference
+        # motion m, |dx_i - dx_j| <= |dx_i - m| + |dx_j - m|, so tracking the largest motion
+        # relative to the cloth's mean motion bounds every pair's relative motion: a cloth carried
+        # as a whole keeps its lists.
+        self.travel = ti.field(ti.f32, shape=B)         # largest relative motion since the lists were built
+        self.last_move = ti.field(ti.f32, shape=B)      # largest relative motion in the last substep
+        self.mean_move = ti.Vector.field(3, ti.f32, shape=B)  # mean motion in the last substep
 
         self.rest.from_numpy(garment.rest_positions.astype(np.float32))
         self.w0.from_numpy(self.inv_mass0)
@@ -209,6 +214,7 @@ class ClothSim:
         self.anchor.fill(NO_GRIPPER)
         self.travel.fill(1e9)  # forces a neighbour search on the next substep
         self.last_move.fill(0.0)
+        self.mean_move.fill(0.0)
 
     def _batched(self, a: np.ndarray, name: str) -> np.ndarray:
         a = np.asarray(a, dtype=np.float32)
@@ -301,6 +307,7 @@ class ClothSim:
     def _compute_tethers(self, envs: ti.types.ndarray()):
         """Rest-mesh distance from every particle to the nearest held one (Bellman-Ford sweeps
         along the edges, forwards then backwards, until nothing changes)."""
+        ti.loop_config(block_dim=1)
         for b in range(self.batch):
             if envs[b]:
                 for i in range(self.n_particles):
@@ -584,16 +591,17 @@ class ClothSim:
 
     @ti.func
     def update_velocity(self, b, i, dt):
-        """v = (x - x_prev) / dt; returns the particle's motion |x - x_prev| in this substep."""
+        """v = (x - x_prev) / dt; returns the particle's motion x - x_prev in this substep."""
         move = self.x[b, i] - self.x_prev[b, i]
         self.v[b, i] = move / dt
-        return move.norm()
+        return move
 
     # ------------------------------------------------------ serial (CPU) frame
     @ti.kernel
     def _frame_serial(self):
         """One frame: cloths in parallel, each cloth's substeps and sweeps serial (Gauss-Seidel)."""
         dt = self.config.dt
+        ti.loop_config(block_dim=1)  # one cloth per thread, even for a batch of 2
         for b in range(self.batch):
             if self.active[b]:
                 for s in range(self.config.substeps):
@@ -616,11 +624,16 @@ class ClothSim:
                                 self.self_collide_gs(b, i)
                     for i in range(self.n_particles):
                         self.collide_ground(b, i)
-                    fastest = 0.0
+                    reference = self.mean_move[b]
+                    total = ti.Vector([0.0, 0.0, 0.0])
+                    largest = 0.0
                     for i in range(self.n_particles):
-                        fastest = ti.max(fastest, self.update_velocity(b, i, dt))
-                    self.last_move[b] = fastest
-                    self.travel[b] += fastest
+                        move = self.update_velocity(b, i, dt)
+                        total += move
+                        largest = ti.max(largest, (move - reference).norm())
+                    self.mean_move[b] = total / self.n_particles
+                    self.last_move[b] = largest
+                    self.travel[b] += largest
 
     # ---------------------------------------------------- parallel (GPU) frame
     def _frame_parallel(self):
@@ -685,10 +698,17 @@ class ClothSim:
         for b, i in self.x:
             if self.active[b]:
                 self.collide_ground(b, i)
-                ti.atomic_max(self.last_move[b], self.update_velocity(b, i, self.config.dt))
+                move = self.update_velocity(b, i, self.config.dt)
+                ti.atomic_max(self.last_move[b], (move - self.mean_move[b]).norm())
+                self.dx[b, i] = move  # scratch, summed below
         for b in range(self.batch):
             if self.active[b]:
                 self.travel[b] += self.last_move[b]
+                total = ti.Vector([0.0, 0.0, 0.0])
+                for i in range(self.n_particles):
+                    total += self.dx[b, i]
+                    self.dx[b, i] = ti.Vector([0.0, 0.0, 0.0])
+                self.mean_move[b] = total / self.n_particles
 
     # ------------------------------------------------------------ measures
     def edge_strain(self) -> np.ndarray:

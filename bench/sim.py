@@ -1,0 +1,133 @@
+"""Simulator speed: one JSON object per scene.
+
+    python bench/sim.py --json              # square 64 x 64 and the default shirt, one core
+    python bench/sim.py --json --envs 2     # plus aggregate pick-and-place actions/s with 2 cloths
+    python bench/sim.py --json --arch cuda --envs 256
+
+Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
+self-collision on. `constraint_updates_per_s_per_core` counts distance-constraint projections per
+second of whole frames (all stages included) with self-collision off, next to `bare_gauss_seidel`:
+a bare serial Gauss-Seidel distance loop in Taichi on the same mesh in the same run.
+"""
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+import taichi as ti
+
+from taichi_cloth.garments import make_garment, make_square
+from taichi_cloth.primitive import PickPlaceConfig, pick_and_place
+from taichi_cloth.sim import ClothSim, SimConfig, init_taichi
+
+
+def bare_gauss_seidel(garment, sweeps: int = 200) -> float:
+    """Constraint projections per second of the plainest serial distance loop (the baseline)."""
+    pairs = np.concatenate([garment.edges(), garment.bending_pairs()]).astype(np.int32)
+    rest = garment.rest_positions
+    x = ti.Vector.field(3, ti.f32, shape=garment.n_particles)
+    pair = ti.Vector.field(2, ti.i32, shape=len(pairs))
+    length = ti.field(ti.f32, shape=len(pairs))
+    x.from_numpy(rest)
+    pair.from_numpy(pairs)
+    length.from_numpy(0.99 * np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1).astype(np.float32))
+
+    @ti.kernel
+    def sweep(n: ti.i32):
+        for _ in range(1):
+            for _s in range(n):
+                for c in range(pair.shape[0]):
+                    i, j = pair[c][0], pair[c][1]
+                    d = x[i] - x[j]
+                    dist = d.norm()
+                    if dist > 1e-9:
+                        corr = 0.5 * (dist - length[c]) / dist * d
+                        x[i] = x[i] - corr
+                        x[j] = x[j] + corr
+
+    sweep(1)
+    start = time.perf_counter()
+    sweep(sweeps)
+    return len(pairs) * sweeps / (time.perf_counter() - start)
+
+
+def dropped(garment, height=0.3):
+    x = garment.rest_positions.copy()
+    x[:, 2] += height
+    return x
+
+
+def time_frames(sim: ClothSim, frames: int) -> float:
+    sim.step(1)  # compile
+    start = time.perf_counter()
+    sim.step(frames)
+    return time.perf_counter() - start
+
+
+def bench_scene(name, garment, config, envs, arch, pick, place):
+    sim = ClothSim(garment, batch=1, config=config)
+    sim.reset(dropped(garment))
+    frames = 60
+    wall = time_frames(sim, frames)
+    plain = ClothSim(garment, batch=1, config=SimConfig(**{**config.__dict__, "self_collision": False}))
+    plain.reset(dropped(garment))
+    plain_wall = time_frames(plain, frames)
+    updates = plain.n_constraints * config.substeps * config.iterations * frames
+
+    sim.reset()
+    pick_and_place(sim, np.array([pick]), np.array([place]))  # compile and warm up
+    sim.reset()
+    start = time.perf_counter()
+    result = pick_and_place(sim, np.array([pick]), np.array([place]))
+    pick_place_wall = time.perf_counter() - start
+    row = {
+        "scene": name, "arch": arch, "particles": garment.n_particles,
+        "constraints": sim.n_constraints, "self_collision": config.self_collision,
+        "substeps": config.substeps, "iterations": config.iterations,
+        "ms_per_frame": 1000 * wall / frames,
+        "wall_s_per_sim_s": wall / (frames * config.frame_dt),
+        "constraint_updates_per_s_per_core": updates / plain_wall,
+        "pick_place_wall_s": pick_place_wall,
+        "pick_place_frames": int(result["frames"][0]),
+    }
+    if envs > 1:
+        batch = ClothSim(garment, batch=envs, config=config)
+        rng = np.random.default_rng(0)
+        picks = np.array(pick) + rng.uniform(-0.03, 0.03, (envs, 2))
+        places = np.array(place) + rng.uniform(-0.03, 0.03, (envs, 2))
+        pick_and_place(batch, picks, places)
+        batch.reset()
+        start = time.perf_counter()
+        pick_and_place(batch, picks, places)
+        wall_b = time.perf_counter() - start
+        row.update({"envs": envs, "actions_per_s": envs / wall_b,
+                    "actions_per_s_one_env": 1.0 / pick_place_wall,
+                    "speedup": envs / wall_b * pick_place_wall})
+    return row
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", action="store_true", help="print one JSON object per line")
+    parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"])
+    parser.add_argument("--envs", type=int, default=1, help="also time B cloths in one simulator")
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    args = parser.parse_args()
+    kwargs = {"cpu_max_num_threads": args.threads} if args.threads else {}
+    init_taichi(args.arch, offline_cache=True, **kwargs)
+    arch = ti.lang.impl.current_cfg().arch.name
+    config = SimConfig()
+    square = make_square(side=0.5, n=64)
+    rows = [{"scene": "bare_gauss_seidel", "arch": arch, "mesh": "square64",
+             "constraint_updates_per_s": bare_gauss_seidel(square)}]
+    # lift 0.25 m, move 0.3 m, lower, release, settle
+    rows.append(bench_scene("square64", square, config, args.envs, arch, (0.15, 0.0), (-0.15, 0.0)))
+    rows.append(bench_scene("shirt", make_garment("shirt"), config, args.envs, arch, (0.2, 0.1), (-0.1, 0.1)))
+    for row in rows:
+        row["cpu_cores"] = os.cpu_count()
+        print(json.dumps(row) if args.json else row, flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,141 @@
+"""Drop a garment, pick it up, carry it, place it and let it settle; write an image strip and an MP4.
+
+    python -m taichi_cloth.demo --category shirt
+    python -m taichi_cloth.demo --category towel --bend-compliance 0.05   # a stiffer towel
+    python -m taichi_cloth.demo --category pants --no-self-collision      # see layers pass through
+    python -m taichi_cloth.demo --gui                                     # live in Taichi's GGUI
+
+Every physical parameter of `SimConfig` is a flag (`--help` lists them), so a student can change
+one and see what it does. Outputs go to `outputs/demo_<category>.{png,mp4}`.
+"""
+import argparse
+import dataclasses
+import os
+import time
+
+import cv2
+import numpy as np
+
+from .garments import CATEGORIES, make_garment
+from .primitive import PickPlaceConfig, gripper_path
+from .render import Renderer, flat_area
+from .sim import ClothSim, SimConfig, init_taichi
+
+
+def add_config_flags(parser: argparse.ArgumentParser, cls, prefix: str = "") -> None:
+    """One flag per dataclass field, typed and defaulted from the field."""
+    for field in dataclasses.fields(cls):
+        flag = "--" + prefix + field.name.replace("_", "-")
+        if field.type in (bool, "bool"):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
+        else:
+            parser.add_argument(flag, type=type(field.default), default=field.default)
+
+
+def config_from_args(args: argparse.Namespace, cls, prefix: str = ""):
+    return cls(**{f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls)})
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--category", default="shirt", choices=CATEGORIES)
+    parser.add_argument("--seed", type=int, default=0, help="garment proportions")
+    parser.add_argument("--spacing", type=float, default=0.015, help="particle spacing, m")
+    parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"])
+    parser.add_argument("--resolution", type=int, default=256, help="rendered image size, pixels")
+    parser.add_argument("--out", default="outputs", help="folder for the PNG strip and the MP4")
+    parser.add_argument("--gui", action="store_true", help="show the simulation live in GGUI")
+    add_config_flags(parser, SimConfig)
+    args = parser.parse_args(argv)
+
+    init_taichi(args.arch, offline_cache=True)
+    config = config_from_args(args, SimConfig)
+    garment = make_garment(args.category, seed=args.seed, spacing=args.spacing)
+    sim = ClothSim(garment, batch=1, config=config)
+    renderer = Renderer(garment.faces, garment.n_particles, batch=1, resolution=args.resolution,
+                        layer=garment.layer)
+    area = flat_area(garment.rest_positions, garment.faces)
+    window = LiveView(garment) if args.gui else None
+    frames, strip = [], []
+
+    def show(label: str) -> None:
+        image = renderer.render(sim.x)["rgb"][0]
+        coverage = renderer.coverage(sim.x, area)[0]
+        image = np.ascontiguousarray(image[..., ::-1])  # RGB -> BGR for OpenCV
+        cv2.putText(image, f"{label}  coverage {coverage:.2f}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        frames.append(image)
+        if window is not None:
+            window.draw(sim.positions()[0])
+
+    start = time.perf_counter()
+    # 1. drop, twisted, from 0.3 m and settle
+    x = garment.rest_positions.copy()
+    x[:, 2] += 0.3 + 0.4 * np.clip(x[:, 0], 0, None)  # one side higher: it lands folded
+    sim.reset(x)
+    for _ in range(90):
+        sim.step()
+        show("drop")
+    strip.append(frames[-1])
+    # 2. grasp the highest point near the right side, lift, carry to the left, lower, release
+    positions = sim.positions()[0]
+    pick = positions[np.argmax(positions[:, 0]), :2] - np.array([0.05, 0.0])
+    place = np.array([-0.15, 0.05])
+    sim.grasp(0, pick[None])
+    path = gripper_path(sim.gripper_positions()[0, 0], place, PickPlaceConfig(), config.frame_dt)
+    for k, target in enumerate(path):
+        sim.move_gripper(0, target[None])
+        sim.step()
+        show("carry")
+        if k == len(path) // 2:
+            strip.append(frames[-1])
+    strip.append(frames[-1])
+    sim.release(0)
+    for _ in range(90):
+        sim.step()
+        show("settle")
+    strip.append(frames[-1])
+    wall = time.perf_counter() - start
+
+    os.makedirs(args.out, exist_ok=True)
+    png = os.path.join(args.out, f"demo_{args.category}.png")
+    mp4 = os.path.join(args.out, f"demo_{args.category}.mp4")
+    cv2.imwrite(png, np.concatenate(strip, axis=1))
+    writer = cv2.VideoWriter(mp4, cv2.VideoWriter_fourcc(*"mp4v"), round(1 / config.frame_dt),
+                             (args.resolution, args.resolution))
+    for image in frames:
+        writer.write(image)
+    writer.release()
+    print(f"{args.category}: {garment.n_particles} particles, {len(frames)} frames "
+          f"({len(frames) * config.frame_dt:.1f} s simulated) in {wall:.1f} s wall; "
+          f"final coverage {renderer.coverage(sim.x, area)[0]:.3f}\nwrote {png} and {mp4}")
+
+
+class LiveView:
+    """A GGUI window showing the cloth mesh in 3-D (needs a display)."""
+
+    def __init__(self, garment):
+        import taichi as ti
+        self.ti = ti
+        self.window = ti.ui.Window("taichi-cloth", (800, 800), vsync=True)
+        self.canvas, self.scene = self.window.get_canvas(), self.window.get_scene()
+        self.camera = ti.ui.Camera()
+        self.camera.position(0.0, -1.4, 1.0)
+        self.camera.lookat(0.0, 0.0, 0.05)
+        self.camera.up(0.0, 0.0, 1.0)
+        self.vertices = ti.Vector.field(3, ti.f32, shape=garment.n_particles)
+        self.indices = ti.field(ti.i32, shape=garment.faces.size)
+        self.indices.from_numpy(garment.faces.reshape(-1).astype(np.int32))
+
+    def draw(self, positions: np.ndarray) -> None:
+        self.vertices.from_numpy(positions.astype(np.float32))
+        self.scene.set_camera(self.camera)
+        self.scene.ambient_light((0.4, 0.4, 0.4))
+        self.scene.point_light(pos=(0.5, -0.5, 2.0), color=(1, 1, 1))
+        self.scene.mesh(self.vertices, indices=self.indices, color=(0.85, 0.35, 0.25), two_sided=True)
+        self.canvas.scene(self.scene)
+        self.window.show()
+
+
+if __name__ == "__main__":
+    main()
