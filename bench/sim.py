@@ -5,7 +5,9 @@
     python bench/sim.py --json --arch cuda --envs 256
 
 Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
-self-collision on. `constraint_updates_per_s_per_core` counts distance-constraint projections per
+self-collision on. With --envs B, `speedup_same_action` is the B-cloth throughput over one cloth's when every
+cloth does the same pick-and-place (parallel scaling), `speedup_varied_actions` when the picks
+and places differ by up to 5 cm (the slowest cloth sets the pace). `constraint_updates_per_s_per_core` counts distance-constraint projections per
 second of whole frames (all stages included) with self-collision off, next to `bare_gauss_seidel`:
 a bare serial Gauss-Seidel distance loop in Taichi on the same mesh in the same run.
 """
@@ -94,16 +96,19 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     if envs > 1:
         batch = ClothSim(garment, batch=envs, config=config)
         rng = np.random.default_rng(0)
-        picks = np.array(pick) + rng.uniform(-0.03, 0.03, (envs, 2))
-        places = np.array(place) + rng.uniform(-0.03, 0.03, (envs, 2))
-        pick_and_place(batch, picks, places)
-        batch.reset()
-        start = time.perf_counter()
-        pick_and_place(batch, picks, places)
-        wall_b = time.perf_counter() - start
-        row.update({"envs": envs, "actions_per_s": envs / wall_b,
-                    "actions_per_s_one_env": 1.0 / pick_place_wall,
-                    "speedup": envs / wall_b * pick_place_wall})
+        same = (np.tile(pick, (envs, 1)), np.tile(place, (envs, 1)))
+        varied = (np.array(pick) + rng.uniform(-0.05, 0.05, (envs, 2)),
+                  np.array(place) + rng.uniform(-0.05, 0.05, (envs, 2)))
+        pick_and_place(batch, *same)  # compile
+        for label, (picks, places) in (("same_action", same), ("varied_actions", varied)):
+            batch.reset()
+            start = time.perf_counter()
+            pick_and_place(batch, picks, places)
+            rate = envs / (time.perf_counter() - start)
+            row[f"actions_per_s_{label}"] = rate
+            row[f"speedup_{label}"] = rate * pick_place_wall  # versus one cloth alone
+        row["envs"] = envs
+        row["actions_per_s_one_env"] = 1.0 / pick_place_wall
     return row
 
 

@@ -17,7 +17,6 @@ class PickPlaceConfig:
     place_height: float = 0.08     # m above the table where the gripper opens
     lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)
     move_speed: float = 0.3        # m/s, mean horizontal speed while carrying
-    settle_speed: float = 0.02     # m/s: settled once the fastest particle is slower
     max_settle_frames: int = 90    # frames of settling at most after the release
     gripper: int = 0               # which gripper of the simulator does the work
 
@@ -79,7 +78,7 @@ def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
         if release.any():
             sim.release(g, release)
         settling = active & (f > path_frames)
-        slow = sim.max_speed() < config.settle_speed
+        slow = sim.settled()
         settled |= settling & slow
         active &= ~(settling & (slow | (f - path_frames >= config.max_settle_frames)))
     return {"grasped": grasped, "frames": frames, "settled": settled}

@@ -42,10 +42,10 @@ class SimConfig:
     stretch_compliance: float = 0.0    # m/N, XPBD alpha of mesh edges (0 = inextensible)
     bend_compliance: float = 2.0       # m/N, XPBD alpha of the bending pairs (larger = softer)
     density: float = 0.2               # kg/m^2, areal density of the fabric (T-shirt cotton ~0.15-0.2)
-    damping: float = 1.0               # 1/s, velocity damping (air drag)
+    damping: float = 3.0               # 1/s, velocity damping (air drag on light fabric)
     thickness: float = 0.012           # m, closest distance two non-neighbouring particles may reach
     self_collision: bool = True        # particle-particle collision between non-neighbours
-    self_friction: float = 0.3         # 0..1, share of relative tangential motion removed on contact
+    self_friction: float = 0.6         # Coulomb mu between cloth layers (cotton on cotton ~0.6)
     static_friction: float = 0.8       # Coulomb mu_s against the table
     kinetic_friction: float = 0.6      # Coulomb mu_k against the table
     max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
@@ -54,13 +54,15 @@ class SimConfig:
     grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
     max_grippers: int = 2              # grippers per cloth
     blowup_speed: float = 50.0         # m/s; a faster particle (or a NaN) raises ClothSimError
+    rest_speed: float = 0.02           # m/s; a particle moving slower over a frame is at rest
+    rest_fraction: float = 0.01        # a cloth has settled once fewer of its particles move
 
     @property
     def dt(self) -> float:
         return self.frame_dt / self.substeps
 
     @property
-    def max_speed(self) -> float:
+    def speed_limit(self) -> float:
         return self.max_travel * self.thickness / self.dt
 
     @property
@@ -98,6 +100,27 @@ def color_constraints(pairs: np.ndarray, n_particles: int) -> tuple[np.ndarray, 
     order = np.argsort(colors, kind="stable")
     offsets = np.searchsorted(colors[order], np.arange(colors.max() + 2))
     return order, offsets
+
+
+def two_ring(edges: np.ndarray, n_particles: int) -> np.ndarray:
+    """(N, R) sorted indices of each particle's mesh neighbours up to two edges away, padded with
+    n_particles. Self-collision ignores these pairs: they are held apart by the mesh itself."""
+    adjacent = [set() for _ in range(n_particles)]
+    for i, j in edges.tolist():
+        adjacent[i].add(j)
+        adjacent[j].add(i)
+    rings = []
+    for i in range(n_particles):
+        ring = set(adjacent[i])
+        for j in adjacent[i]:
+            ring |= adjacent[j]
+        ring.discard(i)
+        rings.append(sorted(ring))
+    width = max(1, max(len(r) for r in rings))
+    table = np.full((n_particles, width), n_particles, dtype=np.int32)
+    for i, ring in enumerate(rings):
+        table[i, :len(ring)] = ring
+    return table
 
 
 def particle_masses(garment: "Garment", density: float) -> np.ndarray:
@@ -150,15 +173,20 @@ class ClothSim:
         self.grip = ti.field(ti.i32, shape=(B, N))               # gripper holding the particle, or -1
         self.grip_offset = ti.Vector.field(3, ti.f32, shape=(B, N))
         self.dx = ti.Vector.field(3, ti.f32, shape=(B, N))       # parallel solver: gathered corrections
-        self.dx_prev = ti.Vector.field(3, ti.f32, shape=(B, N))
+        self.drift_now = ti.Vector.field(3, ti.f32, shape=(B, N))  # parallel solver: scratch
         self.anchor = ti.field(ti.i32, shape=(B, N))             # nearest held particle, or -1
         self.anchor_dist = ti.field(ti.f32, shape=(B, N))        # rest-mesh distance to it, m
         # garment data shared by all cloths
         self.rest = ti.Vector.field(3, ti.f32, shape=N)
         self.w0 = ti.field(ti.f32, shape=N)
         self.pair = ti.Vector.field(2, ti.i32, shape=C)
-        self.edge = ti.Vector.field(2, ti.i32, shape=len(stretch))
-        self.edge_length = ti.field(ti.f32, shape=len(stretch))
+        # tether distances run along the mesh edges and the bending pairs of one layer: the extra
+        # directions bring graph distances within a few percent of true surface distances
+        layer = np.asarray(garment.layer)
+        same_side = (layer[bend[:, 0]] == layer[bend[:, 1]]) | (layer[bend[:, 0]] == 2) | (layer[bend[:, 1]] == 2)
+        paths = np.concatenate([stretch, bend[same_side]]).astype(np.int32)
+        self.path = ti.Vector.field(2, ti.i32, shape=len(paths))
+        self.path_length = ti.field(ti.f32, shape=len(paths))
         self.rest_length = ti.field(ti.f32, shape=C)
         self.alpha = ti.field(ti.f32, shape=C)
         self.lagrange = ti.field(ti.f32, shape=(B, C) if config.iterations > 1 else (1, 1))
@@ -167,7 +195,10 @@ class ClothSim:
         self.gripper_target = ti.Vector.field(3, ti.f32, shape=(B, G))
         # per-cloth flags and reductions
         self.active = ti.field(ti.i32, shape=B)
+        self.rebuild = ti.field(ti.i32, shape=B)        # parallel solver: lists rebuilt this substep
+        self.rebuild_count = ti.field(ti.i32, shape=B)  # neighbour searches so far (a cost statistic)
         self.speed = ti.field(ti.f32, shape=B)          # fastest particle, m/s
+        self.moving = ti.field(ti.i32, shape=B)         # particles faster than rest_speed
         self.bad = ti.field(ti.i32, shape=B)            # NaN or blow-up seen
         # spatial hash (per cloth, counting sort): cell h holds entries[start[h]:start[h+1]]
         self.hash_size = H = 1 << max(4, int(math.ceil(math.log2(2 * N))))
@@ -178,12 +209,14 @@ class ClothSim:
         self.neighbors = ti.field(ti.i32, shape=(B, N, K))
         self.neighbor_count = ti.field(ti.i32, shape=(B, N))
         # Neighbour lists stay valid while no pair can have closed the margin. For any reference
-        # motion m, |dx_i - dx_j| <= |dx_i - m| + |dx_j - m|, so tracking the largest motion
-        # relative to the cloth's mean motion bounds every pair's relative motion: a cloth carried
-        # as a whole keeps its lists.
-        self.travel = ti.field(ti.f32, shape=B)         # largest relative motion since the lists were built
-        self.last_move = ti.field(ti.f32, shape=B)      # largest relative motion in the last substep
-        self.mean_move = ti.Vector.field(3, ti.f32, shape=B)  # mean motion in the last substep
+        # motion m, |d_i - d_j| <= |d_i - m| + |d_j - m|, so the largest displacement since the
+        # lists were built, relative to the cloth's mean displacement, bounds every pair's relative
+        # motion: a cloth carried or swinging as a whole keeps its lists.
+        self.x_build = ti.Vector.field(3, ti.f32, shape=(B, N))  # positions when the lists were built
+        self.drift = ti.field(ti.f32, shape=B)                   # max_i |d_i - m| since then
+        self.drift_ref = ti.Vector.field(3, ti.f32, shape=B)     # m: mean displacement since then
+        self.last_move = ti.field(ti.f32, shape=B)               # largest relative motion of a substep
+        self.mean_move = ti.Vector.field(3, ti.f32, shape=B)     # mean motion of the last substep
 
         self.rest.from_numpy(garment.rest_positions.astype(np.float32))
         self.w0.from_numpy(self.inv_mass0)
@@ -191,9 +224,12 @@ class ClothSim:
         self.rest_length.from_numpy(np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1)
                                     .astype(np.float32))
         self.alpha.from_numpy(compliance.astype(np.float32))
-        self.edge.from_numpy(stretch.astype(np.int32))
-        self.edge_length.from_numpy(np.linalg.norm(rest[stretch[:, 0]] - rest[stretch[:, 1]], axis=1)
+        self.path.from_numpy(paths)
+        self.path_length.from_numpy(np.linalg.norm(rest[paths[:, 0]] - rest[paths[:, 1]], axis=1)
                                     .astype(np.float32))
+        ring = two_ring(stretch, N)
+        self.ring = ti.field(ti.i32, shape=ring.shape)
+        self.ring.from_numpy(ring)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -212,7 +248,8 @@ class ClothSim:
         self.w.from_numpy(np.broadcast_to(self.inv_mass0, (self.batch, self.n_particles)).copy())
         self.grip.fill(NO_GRIPPER)
         self.anchor.fill(NO_GRIPPER)
-        self.travel.fill(1e9)  # forces a neighbour search on the next substep
+        self.drift.fill(1e9)  # forces a neighbour search on the next substep
+        self.drift_ref.fill(0.0)
         self.last_move.fill(0.0)
         self.mean_move.fill(0.0)
 
@@ -306,10 +343,9 @@ class ClothSim:
     @ti.kernel
     def _compute_tethers(self, envs: ti.types.ndarray()):
         """Rest-mesh distance from every particle to the nearest held one (Bellman-Ford sweeps
-        along the edges, forwards then backwards, until nothing changes)."""
-        ti.loop_config(block_dim=1)
-        for b in range(self.batch):
-            if envs[b]:
+        along the tether paths, forwards then backwards, until nothing changes)."""
+        for b, first in ti.ndrange(self.batch, self.n_particles):  # one cloth per thread
+            if first == 0 and envs[b]:
                 for i in range(self.n_particles):
                     held = self.grip[b, i] != NO_GRIPPER
                     self.anchor[b, i] = i if held else NO_GRIPPER
@@ -317,15 +353,16 @@ class ClothSim:
                 changed = True
                 while changed:
                     changed = False
-                    for k in range(2 * self.edge.shape[0]):
-                        e = k if k < self.edge.shape[0] else 2 * self.edge.shape[0] - 1 - k
-                        i, j = self.edge[e][0], self.edge[e][1]
-                        via = self.anchor_dist[b, i] + self.edge_length[e]
+                    n_paths = self.path.shape[0]
+                    for k in range(2 * n_paths):
+                        e = k if k < n_paths else 2 * n_paths - 1 - k
+                        i, j = self.path[e][0], self.path[e][1]
+                        via = self.anchor_dist[b, i] + self.path_length[e]
                         if via < self.anchor_dist[b, j] - 1e-7:
                             self.anchor_dist[b, j] = via
                             self.anchor[b, j] = self.anchor[b, i]
                             changed = True
-                        via = self.anchor_dist[b, j] + self.edge_length[e]
+                        via = self.anchor_dist[b, j] + self.path_length[e]
                         if via < self.anchor_dist[b, i] - 1e-7:
                             self.anchor_dist[b, i] = via
                             self.anchor[b, i] = self.anchor[b, j]
@@ -355,8 +392,8 @@ class ClothSim:
             self._end_frame()
             self._check()
 
-    def settle(self, speed_threshold: float = 0.02, max_frames: int = 120, min_frames: int = 3) -> np.ndarray:
-        """Step each cloth until its fastest particle is slower than `speed_threshold` (m/s).
+    def settle(self, max_frames: int = 120, min_frames: int = 3) -> np.ndarray:
+        """Step each cloth until it has settled (see `settled`), at most `max_frames` frames.
 
         A settled cloth stops stepping while the others go on, so a cloth's result does not depend
         on the rest of the batch. Returns the frames each cloth took.
@@ -367,10 +404,15 @@ class ClothSim:
             self.step(active=active)
             frames += active
             if f + 1 >= min_frames:
-                active &= self.max_speed() >= speed_threshold
+                active &= ~self.settled()
             if not active.any():
                 break
         return frames
+
+    def settled(self) -> np.ndarray:
+        """(B,) True where fewer than `rest_fraction` of the particles moved faster than
+        `rest_speed` in the last frame (a few particles jittering in a pile do not count)."""
+        return self.moving.to_numpy() < self.config.rest_fraction * self.n_particles
 
     def max_speed(self) -> np.ndarray:
         """(B,) speed of the fastest particle of each cloth after the last frame, m/s."""
@@ -399,6 +441,7 @@ class ClothSim:
             self.gripper[b, g] = self.gripper_target[b, g]
         for b in range(self.batch):
             self.speed[b] = 0.0
+            self.moving[b] = 0
             self.bad[b] = 0
         for b, i in self.x:
             s2 = self.v[b, i].norm_sqr()
@@ -406,12 +449,15 @@ class ClothSim:
             if not finite or s2 > self.config.blowup_speed ** 2:
                 self.bad[b] = 1
             elif self.active[b]:
-                ti.atomic_max(self.speed[b], (self.x[b, i] - self.x_frame[b, i]).norm() / self.config.frame_dt)
+                speed = (self.x[b, i] - self.x_frame[b, i]).norm() / self.config.frame_dt
+                ti.atomic_max(self.speed[b], speed)
+                if speed > self.config.rest_speed:
+                    self.moving[b] += 1
 
     # ---------------------------------------------------------- the stages
     @ti.func
     def predict(self, b, i, dt, t):
-        """v <- (v + g dt) * (1 - damping dt), |v| <= max_speed;  x_prev <- x;  x <- x + v dt.
+        """v <- (v + g dt) * (1 - damping dt), |v| <= speed_limit;  x_prev <- x;  x <- x + v dt.
         A grasped particle instead moves rigidly with its gripper, interpolated at substep time t."""
         self.x_prev[b, i] = self.x[b, i]
         g = self.grip[b, i]
@@ -420,8 +466,8 @@ class ClothSim:
             v.z -= GRAVITY * dt
             v *= ti.max(0.0, 1.0 - self.config.damping * dt)
             speed = v.norm()
-            if speed > self.config.max_speed:
-                v *= self.config.max_speed / speed
+            if speed > self.config.speed_limit:
+                v *= self.config.speed_limit / speed
             self.v[b, i] = v
             self.x[b, i] = self.x[b, i] + v * dt
         else:
@@ -492,7 +538,8 @@ class ClothSim:
 
     @ti.func
     def find_neighbors(self, b, i):
-        """Particle i's list: every j != i within `neighbor_radius`, from the 27 cells around it."""
+        """Particle i's list: the particles j within `neighbor_radius`, from the 27 cells around it:
+        j > i for the serial solver (each pair once), every j != i for the gathering one."""
         r2 = self.config.neighbor_radius ** 2
         ci = self.cell_of(self.x[b, i])
         count = 0
@@ -500,76 +547,85 @@ class ClothSim:
             h = self.hash_cell(ci + ti.Vector([o % 3 - 1, o // 3 % 3 - 1, o // 9 - 1]))
             for k in range(self.cell_start[b, h], self.cell_start[b, h + 1]):
                 j = self.cell_entries[b, k]
-                if j != i and count < self.config.max_neighbors:
-                    if (self.x[b, i] - self.x[b, j]).norm_sqr() < r2:
+                listed = j > i if ti.static(self.solver == "serial") else j != i
+                if listed and count < self.config.max_neighbors:
+                    if (self.x[b, i] - self.x[b, j]).norm_sqr() < r2 and not self.in_ring(i, j):
                         self.neighbors[b, i, count] = j
                         count += 1
         self.neighbor_count[b, i] = count
 
     @ti.func
+    def in_ring(self, i, j):
+        """Is j within two mesh edges of i? (a scan of i's sorted ring)"""
+        found = False
+        for k in range(self.ring.shape[1]):
+            r = self.ring[i, k]
+            if r >= j:
+                found = r == j
+                break
+        return found
+
+    @ti.func
     def contact_correction(self, b, i, j):
-        """Push particles i and j apart to d_min = min(thickness, rest distance), so rest neighbours
-        are left alone and pairs already stretched beyond their rest distance are skipped.
-        The part of the overlap that existed at the substep start moves x_prev too, so resolving
-        an old overlap adds no velocity (pre-stabilisation, Macklin et al. 2014): stacked layers
-        rest instead of jittering. Returns the corrections (dx_i, dx_j, dprev_i, dprev_j)."""
+        """Push particles i and j (not within two mesh edges) apart to the distance `thickness`,
+        with Coulomb friction on their tangential motion t in this substep: static (t removed)
+        while |t| < mu depth, else t shrinks by mu depth; depth = the push distance.
+        Returns the corrections (dx_i, dx_j)."""
         d = self.x[b, i] - self.x[b, j]
         dist2 = d.norm_sqr()
         h = self.config.thickness
-        zero = ti.Vector([0.0, 0.0, 0.0])
-        di, dj, pi, pj = zero, zero, zero, zero
+        di = ti.Vector([0.0, 0.0, 0.0])
+        dj = ti.Vector([0.0, 0.0, 0.0])
         wi, wj = self.w[b, i], self.w[b, j]
         if dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
-            rest2 = (self.rest[i] - self.rest[j]).norm_sqr()
-            if dist2 < rest2:
-                dist = ti.sqrt(dist2)
-                n = d / dist
-                min_dist = ti.min(h, ti.sqrt(rest2))
-                old_overlap = ti.max(0.0, min_dist - (self.x_prev[b, i] - self.x_prev[b, j]).norm())
-                old_overlap = ti.min(old_overlap, min_dist - dist)
-                share_i, share_j = wi / (wi + wj), wj / (wi + wj)
-                di = share_i * (min_dist - dist) * n
-                dj = -share_j * (min_dist - dist) * n
-                pi = share_i * old_overlap * n
-                pj = -share_j * old_overlap * n
-                # friction: damp the tangential relative motion of the pair during this substep
-                rel = (self.x[b, i] - self.x_prev[b, i]) - (self.x[b, j] - self.x_prev[b, j])
-                tangential = rel - rel.dot(n) * n
-                di -= self.config.self_friction * share_i * tangential
-                dj += self.config.self_friction * share_j * tangential
-        return di, dj, pi, pj
+            dist = ti.sqrt(dist2)
+            n = d / dist
+            share_i, share_j = wi / (wi + wj), wj / (wi + wj)
+            rel = (self.x[b, i] - self.x_prev[b, i]) - (self.x[b, j] - self.x_prev[b, j])
+            t = rel - rel.dot(n) * n
+            slide = t.norm()
+            limit = self.config.self_friction * (h - dist)
+            if slide > limit:
+                t *= limit / slide
+            di = share_i * ((h - dist) * n - t)
+            dj = -share_j * ((h - dist) * n - t)
+        return di, dj
 
     @ti.func
     def self_collide_gs(self, b, i):
         """Gauss-Seidel: resolve each pair (i, j > i) of particle i's neighbour list in place."""
         for k in range(self.neighbor_count[b, i]):
             j = self.neighbors[b, i, k]
-            if j > i:
-                di, dj, pi, pj = self.contact_correction(b, i, j)
-                self.x[b, i] = self.x[b, i] + di
-                self.x[b, j] = self.x[b, j] + dj
-                self.x_prev[b, i] = self.x_prev[b, i] + pi
-                self.x_prev[b, j] = self.x_prev[b, j] + pj
+            di, dj = self.contact_correction(b, i, j)
+            self.x[b, i] = self.x[b, i] + di
+            self.x[b, j] = self.x[b, j] + dj
 
     @ti.func
     def self_collide_gather(self, b, i):
         """Jacobi: particle i averages its own corrections over its pairs (a gather, no scatter)."""
         total = ti.Vector([0.0, 0.0, 0.0])
-        total_prev = ti.Vector([0.0, 0.0, 0.0])
         count = 0
         for k in range(self.neighbor_count[b, i]):
-            di, _, pi, _ = self.contact_correction(b, i, self.neighbors[b, i, k])
+            di, _ = self.contact_correction(b, i, self.neighbors[b, i, k])
             if di.norm_sqr() > 0.0:
                 total += di
-                total_prev += pi
                 count += 1
         self.dx[b, i] = total / ti.max(count, 1)
-        self.dx_prev[b, i] = total_prev / ti.max(count, 1)
 
     @ti.func
     def lists_expired(self, b):
-        """Lists stay valid while no pair can have closed the margin: 2 x (motion so far + next)."""
-        return 2.0 * (self.travel[b] + self.last_move[b]) > self.config.neighbor_margin * self.config.thickness
+        """A pair may have closed the margin: 2 x (drift so far + one more substep)."""
+        return 2.0 * (self.drift[b] + self.last_move[b]) > self.config.neighbor_margin * self.config.thickness
+
+    @ti.func
+    def rebuild_neighbors(self, b):
+        self.build_hash(b)
+        for i in range(self.n_particles):
+            self.find_neighbors(b, i)
+            self.x_build[b, i] = self.x[b, i]
+        self.drift[b] = 0.0
+        self.drift_ref[b] = ti.Vector([0.0, 0.0, 0.0])
+        self.rebuild_count[b] += 1
 
     @ti.func
     def collide_ground(self, b, i):
@@ -601,9 +657,10 @@ class ClothSim:
     def _frame_serial(self):
         """One frame: cloths in parallel, each cloth's substeps and sweeps serial (Gauss-Seidel)."""
         dt = self.config.dt
-        ti.loop_config(block_dim=1)  # one cloth per thread, even for a batch of 2
-        for b in range(self.batch):
-            if self.active[b]:
+        # Taichi runs a parallel loop of a few iterations on one thread, so the loop spans
+        # (cloth, particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
+        for b, first in ti.ndrange(self.batch, self.n_particles):
+            if first == 0 and self.active[b]:
                 for s in range(self.config.substeps):
                     t = (s + 1.0) / self.config.substeps
                     for i in range(self.n_particles):
@@ -615,25 +672,25 @@ class ClothSim:
                         self.solve_tether(b, i)
                     if ti.static(self.config.self_collision):
                         if self.lists_expired(b):
-                            self.build_hash(b)
-                            for i in range(self.n_particles):
-                                self.find_neighbors(b, i)
-                            self.travel[b] = 0.0
+                            self.rebuild_neighbors(b)
                         for i in range(self.n_particles):
-                            if self.w[b, i] > 0.0:
-                                self.self_collide_gs(b, i)
+                            self.self_collide_gs(b, i)
                     for i in range(self.n_particles):
                         self.collide_ground(b, i)
-                    reference = self.mean_move[b]
-                    total = ti.Vector([0.0, 0.0, 0.0])
-                    largest = 0.0
+                    move_ref, drift_ref = self.mean_move[b], self.drift_ref[b]
+                    move_sum, drift_sum = ti.Vector([0.0, 0.0, 0.0]), ti.Vector([0.0, 0.0, 0.0])
+                    largest_move, largest_drift = 0.0, 0.0
                     for i in range(self.n_particles):
                         move = self.update_velocity(b, i, dt)
-                        total += move
-                        largest = ti.max(largest, (move - reference).norm())
-                    self.mean_move[b] = total / self.n_particles
-                    self.last_move[b] = largest
-                    self.travel[b] += largest
+                        drift = self.x[b, i] - self.x_build[b, i]
+                        move_sum += move
+                        drift_sum += drift
+                        largest_move = ti.max(largest_move, (move - move_ref).norm())
+                        largest_drift = ti.max(largest_drift, (drift - drift_ref).norm())
+                    self.mean_move[b] = move_sum / self.n_particles
+                    self.drift_ref[b] = drift_sum / self.n_particles
+                    self.last_move[b] = largest_move
+                    self.drift[b] = largest_drift
 
     # ---------------------------------------------------- parallel (GPU) frame
     def _frame_parallel(self):
@@ -669,14 +726,18 @@ class ClothSim:
     @ti.kernel
     def _refresh_neighbors_all(self):
         for b in range(self.batch):
-            if self.active[b] and self.lists_expired(b):
+            self.rebuild[b] = self.active[b] and self.lists_expired(b)
+            if self.rebuild[b]:
                 self.build_hash(b)
         for b, i in self.x:
-            if self.active[b] and self.lists_expired(b):
+            if self.rebuild[b]:
                 self.find_neighbors(b, i)
+                self.x_build[b, i] = self.x[b, i]
         for b in range(self.batch):
-            if self.active[b] and self.lists_expired(b):
-                self.travel[b] = 0.0
+            if self.rebuild[b]:
+                self.drift[b] = 0.0
+                self.drift_ref[b] = ti.Vector([0.0, 0.0, 0.0])
+                self.rebuild_count[b] += 1
 
     @ti.kernel
     def _self_collide_all(self):
@@ -686,29 +747,32 @@ class ClothSim:
         for b, i in self.x:
             if self.active[b]:
                 self.x[b, i] = self.x[b, i] + self.dx[b, i]
-                self.x_prev[b, i] = self.x_prev[b, i] + self.dx_prev[b, i]
                 self.dx[b, i] = ti.Vector([0.0, 0.0, 0.0])
-                self.dx_prev[b, i] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.kernel
     def _finish_substep(self):
         for b in range(self.batch):
             if self.active[b]:
                 self.last_move[b] = 0.0
+                self.drift[b] = 0.0
         for b, i in self.x:
             if self.active[b]:
                 self.collide_ground(b, i)
                 move = self.update_velocity(b, i, self.config.dt)
+                drift = self.x[b, i] - self.x_build[b, i]
                 ti.atomic_max(self.last_move[b], (move - self.mean_move[b]).norm())
+                ti.atomic_max(self.drift[b], (drift - self.drift_ref[b]).norm())
                 self.dx[b, i] = move  # scratch, summed below
+                self.drift_now[b, i] = drift
         for b in range(self.batch):
             if self.active[b]:
-                self.travel[b] += self.last_move[b]
-                total = ti.Vector([0.0, 0.0, 0.0])
+                move_sum, drift_sum = ti.Vector([0.0, 0.0, 0.0]), ti.Vector([0.0, 0.0, 0.0])
                 for i in range(self.n_particles):
-                    total += self.dx[b, i]
+                    move_sum += self.dx[b, i]
+                    drift_sum += self.drift_now[b, i]
                     self.dx[b, i] = ti.Vector([0.0, 0.0, 0.0])
-                self.mean_move[b] = total / self.n_particles
+                self.mean_move[b] = move_sum / self.n_particles
+                self.drift_ref[b] = drift_sum / self.n_particles
 
     # ------------------------------------------------------------ measures
     def edge_strain(self) -> np.ndarray:

@@ -5,7 +5,7 @@ import pytest
 from taichi_cloth.garments import CATEGORIES, make_garment
 from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.render import Renderer, flat_area
-from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig
+from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig, two_ring
 
 COARSE = 0.03   # m particle spacing for tests
 CFG = SimConfig()
@@ -27,12 +27,16 @@ def lifted(garment, height):
     return x
 
 
-def non_neighbour_min_distance(garment, x, thickness):
-    """Smallest distance between particles whose rest distance is at least `thickness`."""
-    rest = garment.rest_positions
+def non_neighbour_min_distance(garment, x):
+    """Smallest distance between particles more than two mesh edges apart."""
+    n = garment.n_particles
+    near = np.eye(n, dtype=bool)
+    ring = two_ring(garment.edges(), n)
+    rows = np.repeat(np.arange(n), ring.shape[1])
+    keep = ring.reshape(-1) < n
+    near[rows[keep], ring.reshape(-1)[keep]] = True
     d = np.linalg.norm(x[:, None] - x[None], axis=2)
-    far_at_rest = np.linalg.norm(rest[:, None] - rest[None], axis=2) >= thickness
-    return d[far_at_rest].min()
+    return d[~near].min()
 
 
 @pytest.mark.parametrize("category", CATEGORIES)
@@ -49,7 +53,7 @@ def test_drop_settles_on_table(category):
     speed = sim.frame_speeds()[0]
     print(f"{category}: settle frames {frames[0]}, speed mean {speed.mean():.4f} max {speed.max():.4f} m/s")
     assert speed.mean() < 0.01, "the cloth is still moving as a whole"
-    assert non_neighbour_min_distance(garment, x, CFG.thickness) > 0.5 * CFG.thickness
+    assert non_neighbour_min_distance(garment, x) > 0.5 * CFG.thickness
 
 
 def test_hanging_strain(towel, towel_sim):
@@ -78,7 +82,7 @@ def test_crumpled_drop_keeps_layers_apart():
     sim.release(0)
     sim.step(60)
     x = sim.positions()[0]
-    gap = non_neighbour_min_distance(garment, x, CFG.thickness)
+    gap = non_neighbour_min_distance(garment, x)
     print(f"closest non-neighbours after a crumpled drop: {gap * 1000:.1f} mm")
     assert gap > 0.5 * CFG.thickness
     assert x[:, 2].min() > -1e-3
@@ -120,8 +124,6 @@ def test_grasp_follows_gripper(towel, towel_sim):
         assert error < 1e-3
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 2): the released point lands 2-6 cm from "
-                   "the place point, the cloth folding over as it falls from the 0.08 m release height")
 def test_placed_point_lands_near_place_point(towel, towel_sim):
     sim = towel_sim
     sim.reset()
