@@ -14,7 +14,7 @@ from .sim import ClothSim
 @dataclass(frozen=True)
 class PickPlaceConfig:
     lift_height: float = 0.25      # m above the table while carrying
-    place_height: float = 0.08     # m above the table where the gripper opens
+    place_height: float = 0.04     # m above the table where the gripper opens (reference 0.08: lands 2-8 cm off)
     lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)
     move_speed: float = 0.3        # m/s, mean horizontal speed while carrying
     max_settle_frames: int = 90    # frames of settling at most after the release

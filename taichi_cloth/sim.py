@@ -49,7 +49,7 @@ class SimConfig:
     static_friction: float = 0.8       # Coulomb mu_s against the table
     kinetic_friction: float = 0.6      # Coulomb mu_k against the table
     max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
-    neighbor_margin: float = 1.0       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
+    neighbor_margin: float = 2.0       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
     max_neighbors: int = 64            # neighbour list capacity per particle
     grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
     max_grippers: int = 2              # grippers per cloth
@@ -538,20 +538,32 @@ class ClothSim:
 
     @ti.func
     def find_neighbors(self, b, i):
-        """Particle i's list: the particles j within `neighbor_radius`, from the 27 cells around it:
-        j > i for the serial solver (each pair once), every j != i for the gathering one."""
+        """Particle i's list: the particles j within `neighbor_radius` that are not mesh neighbours.
+        The gathering solver lists every such j from the 27 cells around i. The serial one stores
+        each pair once, with the particle whose cell comes first: it scans only the 13 cells after
+        its own (and its own cell for j > i), which halves the search."""
         r2 = self.config.neighbor_radius ** 2
         ci = self.cell_of(self.x[b, i])
         count = 0
-        for o in range(27):
-            h = self.hash_cell(ci + ti.Vector([o % 3 - 1, o // 3 % 3 - 1, o // 9 - 1]))
+        first = 13 if ti.static(self.solver == "serial") else 0  # offset 13 is the cell itself
+        for o in range(first, 27):
+            off = ti.Vector([o // 9 - 1, o // 3 % 3 - 1, o % 3 - 1])  # lexicographic: o > 13 is after
+            h = self.hash_cell(ci + off)
             for k in range(self.cell_start[b, h], self.cell_start[b, h + 1]):
                 j = self.cell_entries[b, k]
-                listed = j > i if ti.static(self.solver == "serial") else j != i
-                if listed and count < self.config.max_neighbors:
-                    if (self.x[b, i] - self.x[b, j]).norm_sqr() < r2 and not self.in_ring(i, j):
-                        self.neighbors[b, i, count] = j
-                        count += 1
+                listed = j != i
+                if ti.static(self.solver == "serial"):
+                    listed = j > i or o > 13
+                # nested ifs: Taichi's `and` evaluates both sides
+                if listed:
+                    d = self.x[b, i] - self.x[b, j]
+                    if d.norm_sqr() < r2:
+                        # the bucket may hold other cells' particles (hash collisions): take j only
+                        # through its own cell, so no pair is listed twice
+                        if all(self.cell_of(self.x[b, j]) == ci + off):
+                            if count < self.config.max_neighbors and not self.in_ring(i, j):
+                                self.neighbors[b, i, count] = j
+                                count += 1
         self.neighbor_count[b, i] = count
 
     @ti.func
