@@ -77,12 +77,19 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     plain_wall = time_frames(plain, frames)
     updates = plain.n_constraints * config.substeps * config.iterations * frames
 
-    sim.reset()
+    # one full pick-and-place from the flat garment: lift 0.25 m, move 0.3 m, lower, release,
+    # settle; the mean over three pick points, each in its own direction
     pick_and_place(sim, np.array([pick]), np.array([place]))  # compile and warm up
-    sim.reset()
-    start = time.perf_counter()
-    result = pick_and_place(sim, np.array([pick]), np.array([place]))
-    pick_place_wall = time.perf_counter() - start
+    walls, frames_taken = [], []
+    for angle in (0.0, 2.1, 4.2):
+        c, s = np.cos(angle), np.sin(angle)
+        turn = np.array([[c, -s], [s, c]])
+        sim.reset()
+        start = time.perf_counter()
+        result = pick_and_place(sim, (turn @ pick)[None], (turn @ place)[None])
+        walls.append(time.perf_counter() - start)
+        frames_taken.append(int(result["frames"][0]))
+    pick_place_wall = float(np.mean(walls))
     row = {
         "scene": name, "arch": arch, "particles": garment.n_particles,
         "constraints": sim.n_constraints, "self_collision": config.self_collision,
@@ -91,14 +98,14 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         "wall_s_per_sim_s": wall / (frames * config.frame_dt),
         "constraint_updates_per_s_per_core": updates / plain_wall,
         "pick_place_wall_s": pick_place_wall,
-        "pick_place_frames": int(result["frames"][0]),
+        "pick_place_wall_s_each": [round(w, 3) for w in walls],
+        "pick_place_frames_each": frames_taken,
     }
     if envs > 1:
         batch = ClothSim(garment, batch=envs, config=config)
         rng = np.random.default_rng(0)
         same = (np.tile(pick, (envs, 1)), np.tile(place, (envs, 1)))
-        varied = (np.array(pick) + rng.uniform(-0.05, 0.05, (envs, 2)),
-                  np.array(place) + rng.uniform(-0.05, 0.05, (envs, 2)))
+        varied = (pick + rng.uniform(-0.05, 0.05, (envs, 2)), place + rng.uniform(-0.05, 0.05, (envs, 2)))
         pick_and_place(batch, *same)  # compile
         for label, (picks, places) in (("same_action", same), ("varied_actions", varied)):
             batch.reset()
@@ -127,8 +134,10 @@ def main():
     rows = [{"scene": "bare_gauss_seidel", "arch": arch, "mesh": "square64",
              "constraint_updates_per_s": bare_gauss_seidel(square)}]
     # lift 0.25 m, move 0.3 m, lower, release, settle
-    rows.append(bench_scene("square64", square, config, args.envs, arch, (0.15, 0.0), (-0.15, 0.0)))
-    rows.append(bench_scene("shirt", make_garment("shirt"), config, args.envs, arch, (0.2, 0.1), (-0.1, 0.1)))
+    rows.append(bench_scene("square64", square, config, args.envs, arch, np.array([0.15, 0.0]),
+                            np.array([-0.15, 0.0])))
+    rows.append(bench_scene("shirt", make_garment("shirt"), config, args.envs, arch, np.array([0.2, 0.05]),
+                            np.array([-0.1, 0.05])))
     for row in rows:
         row["cpu_cores"] = os.cpu_count()
         print(json.dumps(row) if args.json else row, flush=True)

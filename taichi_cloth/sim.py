@@ -50,7 +50,7 @@ class SimConfig:
     kinetic_friction: float = 0.6      # Coulomb mu_k against the table
     max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
     neighbor_margin: float = 2.0       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
-    max_neighbors: int = 64            # neighbour list capacity per particle
+    max_neighbors: int = 96            # neighbour list capacity per particle (see neighbor_overflows)
     grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
     max_grippers: int = 2              # grippers per cloth
     blowup_speed: float = 50.0         # m/s; a faster particle (or a NaN) raises ClothSimError
@@ -197,6 +197,7 @@ class ClothSim:
         self.active = ti.field(ti.i32, shape=B)
         self.rebuild = ti.field(ti.i32, shape=B)        # parallel solver: lists rebuilt this substep
         self.rebuild_count = ti.field(ti.i32, shape=B)  # neighbour searches so far (a cost statistic)
+        self.overflow = ti.field(ti.i32, shape=B)       # a neighbour list was full (contacts missed)
         self.speed = ti.field(ti.f32, shape=B)          # fastest particle, m/s
         self.moving = ti.field(ti.i32, shape=B)         # particles faster than rest_speed
         self.bad = ti.field(ti.i32, shape=B)            # NaN or blow-up seen
@@ -249,6 +250,7 @@ class ClothSim:
         self.grip.fill(NO_GRIPPER)
         self.anchor.fill(NO_GRIPPER)
         self.drift.fill(1e9)  # forces a neighbour search on the next substep
+        self.overflow.fill(0)
         self.drift_ref.fill(0.0)
         self.last_move.fill(0.0)
         self.mean_move.fill(0.0)
@@ -414,6 +416,11 @@ class ClothSim:
         `rest_speed` in the last frame (a few particles jittering in a pile do not count)."""
         return self.moving.to_numpy() < self.config.rest_fraction * self.n_particles
 
+    def neighbor_overflows(self) -> np.ndarray:
+        """(B,) True where a neighbour list overflowed since the last reset: some contacts were
+        not seen. Raise `SimConfig.max_neighbors` (or lower `neighbor_margin`) if this happens."""
+        return self.overflow.to_numpy().astype(bool)
+
     def max_speed(self) -> np.ndarray:
         """(B,) speed of the fastest particle of each cloth after the last frame, m/s."""
         return self.speed.to_numpy()
@@ -561,9 +568,12 @@ class ClothSim:
                         # the bucket may hold other cells' particles (hash collisions): take j only
                         # through its own cell, so no pair is listed twice
                         if all(self.cell_of(self.x[b, j]) == ci + off):
-                            if count < self.config.max_neighbors and not self.in_ring(i, j):
-                                self.neighbors[b, i, count] = j
-                                count += 1
+                            if not self.in_ring(i, j):
+                                if count < self.config.max_neighbors:
+                                    self.neighbors[b, i, count] = j
+                                    count += 1
+                                else:
+                                    self.overflow[b] = 1
         self.neighbor_count[b, i] = count
 
     @ti.func
