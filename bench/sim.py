@@ -5,11 +5,18 @@
     python bench/sim.py --json --arch cuda --envs 256
 
 Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
-self-collision on. With --envs B, `speedup_same_action` is the B-cloth throughput over one cloth's when every
-cloth does the same pick-and-place (parallel scaling), `speedup_varied_actions` when the picks
-and places differ by up to 5 cm (the slowest cloth sets the pace). `constraint_updates_per_s_per_core` counts distance-constraint projections per
-second of whole frames (all stages included) with self-collision off, next to `bare_gauss_seidel`:
-a bare serial Gauss-Seidel distance loop in Taichi on the same mesh in the same run.
+self-collision on.
+
+- `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
+  constraint stage (serial sweeps, best of 3), next to `bare_gauss_seidel`, a bare serial
+  Gauss-Seidel distance loop in Taichi on the square's mesh in the same run.
+- `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
+  self-collision off) divided by their wall time.
+- `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, release, settle)
+  from the flat cloth, the mean over three directions.
+- With --envs B: `speedup_same_action` is the throughput of B cloths in one simulator over one
+  cloth's when all do the same action (parallel scaling); `speedup_varied_actions` when picks and
+  places differ by up to 5 cm (the slowest cloth sets the pace).
 """
 import argparse
 import json
@@ -49,9 +56,36 @@ def bare_gauss_seidel(garment, sweeps: int = 200) -> float:
                         x[j] = x[j] + corr
 
     sweep(1)
-    start = time.perf_counter()
-    sweep(sweeps)
-    return len(pairs) * sweeps / (time.perf_counter() - start)
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        sweep(sweeps)
+        best = min(best, time.perf_counter() - start)
+    return len(pairs) * sweeps / best
+
+
+@ti.data_oriented
+class TimedSim(ClothSim):
+    """The simulator with one extra kernel: its own XPBD constraint stage, swept n times."""
+
+    @ti.kernel
+    def sweep_constraints(self, n: ti.i32):
+        for _ in range(1):
+            for _s in range(n):
+                for c in range(self.n_constraints):
+                    self.solve_distance(0, c, self.config.dt, 0)
+
+
+def solver_rate(garment, config, sweeps: int = 300) -> float:
+    """Constraint projections per second of the simulator's own constraint stage, best of 3."""
+    sim = TimedSim(garment, batch=1, config=config)
+    sim.sweep_constraints(1)
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        sim.sweep_constraints(sweeps)
+        best = min(best, time.perf_counter() - start)
+    return sim.n_constraints * sweeps / best
 
 
 def dropped(garment, height=0.3):
@@ -96,7 +130,8 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         "substeps": config.substeps, "iterations": config.iterations,
         "ms_per_frame": 1000 * wall / frames,
         "wall_s_per_sim_s": wall / (frames * config.frame_dt),
-        "constraint_updates_per_s_per_core": updates / plain_wall,
+        "constraint_updates_per_s_per_core": solver_rate(garment, config),
+        "frame_constraint_updates_per_s": updates / plain_wall,
         "pick_place_wall_s": pick_place_wall,
         "pick_place_wall_s_each": [round(w, 3) for w in walls],
         "pick_place_frames_each": frames_taken,

@@ -205,6 +205,7 @@ class ClothSim:
         self.hash_size = H = 1 << max(4, int(math.ceil(math.log2(2 * N))))
         self.cell_start = ti.field(ti.i32, shape=(B, H + 1))
         self.cell_entries = ti.field(ti.i32, shape=(B, N))
+        self.cell_positions = ti.Vector.field(3, ti.f32, shape=(B, N))
         # neighbour lists within neighbor_radius, reused until the cloth has moved half the margin
         K = config.max_neighbors if config.self_collision else 1
         self.neighbors = ti.field(ti.i32, shape=(B, N, K))
@@ -542,6 +543,7 @@ class ClothSim:
             k = self.cell_start[b, h] - 1
             self.cell_start[b, h] = k
             self.cell_entries[b, k] = i
+            self.cell_positions[b, k] = self.x[b, i]  # scanned in cell order: contiguous reads
 
     @ti.func
     def find_neighbors(self, b, i):
@@ -550,7 +552,8 @@ class ClothSim:
         each pair once, with the particle whose cell comes first: it scans only the 13 cells after
         its own (and its own cell for j > i), which halves the search."""
         r2 = self.config.neighbor_radius ** 2
-        ci = self.cell_of(self.x[b, i])
+        xi = self.x[b, i]
+        ci = self.cell_of(xi)
         count = 0
         first = 13 if ti.static(self.solver == "serial") else 0  # offset 13 is the cell itself
         for o in range(first, 27):
@@ -563,11 +566,11 @@ class ClothSim:
                     listed = j > i or o > 13
                 # nested ifs: Taichi's `and` evaluates both sides
                 if listed:
-                    d = self.x[b, i] - self.x[b, j]
-                    if d.norm_sqr() < r2:
+                    xj = self.cell_positions[b, k]
+                    if (xi - xj).norm_sqr() < r2:
                         # the bucket may hold other cells' particles (hash collisions): take j only
                         # through its own cell, so no pair is listed twice
-                        if all(self.cell_of(self.x[b, j]) == ci + off):
+                        if all(self.cell_of(xj) == ci + off):
                             if not self.in_ring(i, j):
                                 if count < self.config.max_neighbors:
                                     self.neighbors[b, i, count] = j
