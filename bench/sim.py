@@ -8,8 +8,8 @@ Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default 
 self-collision on.
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
-  constraint stage (serial sweeps, best of 3), next to `bare_gauss_seidel`, a bare serial
-  Gauss-Seidel distance loop in Taichi on the square's mesh in the same run.
+  constraint stage (serial sweeps, best of 3), next to a bare serial Gauss-Seidel distance loop in
+  Taichi over the same constraints in the same run, in mesh order and in colour order.
 - `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
   self-collision off) divided by their wall time.
 - `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, release, settle)
@@ -28,12 +28,16 @@ import taichi as ti
 
 from taichi_cloth.garments import make_garment, make_square
 from taichi_cloth.primitive import PickPlaceConfig, pick_and_place
-from taichi_cloth.sim import ClothSim, SimConfig, init_taichi
+from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, init_taichi
 
 
-def bare_gauss_seidel(garment, sweeps: int = 200) -> float:
-    """Constraint projections per second of the plainest serial distance loop (the baseline)."""
+def bare_gauss_seidel(garment, colored: bool, sweeps: int = 200) -> float:
+    """Constraint projections per second of the plainest serial distance loop (the baseline),
+    over the same constraints as the simulator, in mesh order or in the simulator's colour order
+    (consecutive constraints then share no particle, which lets the CPU overlap them)."""
     pairs = np.concatenate([garment.edges(), garment.bending_pairs()]).astype(np.int32)
+    if colored:
+        pairs = pairs[color_constraints(pairs, garment.n_particles)[0]]
     rest = garment.rest_positions
     x = ti.Vector.field(3, ti.f32, shape=garment.n_particles)
     pair = ti.Vector.field(2, ti.i32, shape=len(pairs))
@@ -131,6 +135,8 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         "ms_per_frame": 1000 * wall / frames,
         "wall_s_per_sim_s": wall / (frames * config.frame_dt),
         "constraint_updates_per_s_per_core": solver_rate(garment, config),
+        "bare_gauss_seidel_mesh_order": bare_gauss_seidel(garment, colored=False),
+        "bare_gauss_seidel_colour_order": bare_gauss_seidel(garment, colored=True),
         "frame_constraint_updates_per_s": updates / plain_wall,
         "pick_place_wall_s": pick_place_wall,
         "pick_place_wall_s_each": [round(w, 3) for w in walls],
@@ -148,9 +154,9 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
             pick_and_place(batch, picks, places)
             rate = envs / (time.perf_counter() - start)
             row[f"actions_per_s_{label}"] = rate
-            row[f"speedup_{label}"] = rate * pick_place_wall  # versus one cloth alone
+            row[f"speedup_{label}"] = rate * walls[0]  # versus one cloth alone, the same action
         row["envs"] = envs
-        row["actions_per_s_one_env"] = 1.0 / pick_place_wall
+        row["actions_per_s_one_env"] = 1.0 / walls[0]
     return row
 
 
@@ -166,8 +172,7 @@ def main():
     arch = ti.lang.impl.current_cfg().arch.name
     config = SimConfig()
     square = make_square(side=0.5, n=64)
-    rows = [{"scene": "bare_gauss_seidel", "arch": arch, "mesh": "square64",
-             "constraint_updates_per_s": bare_gauss_seidel(square)}]
+    rows = []
     # lift 0.25 m, move 0.3 m, lower, release, settle
     rows.append(bench_scene("square64", square, config, args.envs, arch, np.array([0.15, 0.0]),
                             np.array([-0.15, 0.0])))

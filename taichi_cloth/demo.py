@@ -77,11 +77,12 @@ def main(argv=None) -> None:
         sim.step()
         show("drop")
     strip.append(frames[-1])
-    # 2. grasp the highest point near the right side, lift, carry to the left, lower, release
+    # 2. grasp 5 cm in from the rightmost point, lift, carry to the left, lower, release
     positions = sim.positions()[0]
     pick = positions[np.argmax(positions[:, 0]), :2] - np.array([0.05, 0.0])
     place = np.array([-0.15, 0.05])
-    sim.grasp(0, pick[None])
+    if sim.grasp(0, pick[None])[0] == 0:
+        raise SystemExit(f"the gripper found no cloth at {pick}; try another --seed")
     path = gripper_path(sim.gripper_positions()[0, 0], place, PickPlaceConfig(), config.frame_dt)
     for k, target in enumerate(path):
         sim.move_gripper(0, target[None])

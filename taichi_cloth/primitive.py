@@ -47,13 +47,18 @@ def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
                    config: PickPlaceConfig = PickPlaceConfig(), envs: np.ndarray | None = None) -> dict:
     """Run one pick-and-place in every cloth of `sim`: picks and places are (B, 2) table points, m.
 
-    Returns {"grasped": (B,) bool, "frames": (B,) frames simulated, "settled": (B,) bool}.
-    A pick that reaches no cloth leaves that cloth untouched (grasped=False, 0 frames).
+    Returns {"grasped": (B,) bool, "frames": (B,) frames simulated, "settled": (B,) bool, True
+    where the cloth came to rest within `max_settle_frames` of the release}. A pick that reaches
+    no cloth leaves that cloth untouched and unstepped (grasped=False, 0 frames, settled=False).
     """
     B = sim.batch
-    picks = np.asarray(picks, dtype=np.float64).reshape(B, 2)
-    places = np.asarray(places, dtype=np.float64).reshape(B, 2)
-    envs = np.ones(B, bool) if envs is None else np.asarray(envs, bool)
+    picks, places = np.asarray(picks, dtype=np.float64), np.asarray(places, dtype=np.float64)
+    for name, points in (("picks", picks), ("places", places)):
+        if points.shape != (B, 2):
+            raise ValueError(f"{name} must have shape ({B}, 2), got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError(f"{name} contain NaN or inf")
+    envs = sim._env_mask(envs, "envs")
     g = config.gripper
     grasped = sim.grasp(g, picks, envs) > 0
     start = sim.gripper_positions()[:, g]
@@ -62,7 +67,7 @@ def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
     path_frames = np.array([len(p) for p in paths])
 
     frames = np.zeros(B, dtype=np.int64)
-    settled = ~grasped
+    settled = np.zeros(B, dtype=bool)
     active = grasped.copy()
     targets = sim.gripper_positions()[:, g].copy()
     f = 0

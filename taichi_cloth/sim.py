@@ -57,6 +57,22 @@ class SimConfig:
     rest_speed: float = 0.02           # m/s; a particle moving slower over a frame is at rest
     rest_fraction: float = 0.01        # a cloth has settled once fewer of its particles move
 
+    def __post_init__(self):
+        positive = ("frame_dt", "density", "thickness", "max_travel", "neighbor_margin", "grasp_radius",
+                    "blowup_speed", "rest_speed", "rest_fraction")
+        non_negative = ("stretch_compliance", "bend_compliance", "damping", "self_friction",
+                        "static_friction", "kinetic_friction")
+        at_least_one = ("substeps", "iterations", "max_neighbors", "max_grippers")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in non_negative:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"SimConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in at_least_one:
+            if getattr(self, name) < 1:
+                raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
+
     @property
     def dt(self) -> float:
         return self.frame_dt / self.substeps
@@ -75,7 +91,8 @@ class ClothSimError(RuntimeError):
 
 
 def init_taichi(arch: str = "cpu", seed: int = 0, **kwargs) -> None:
-    """`ti.init` for entry points: arch is 'cpu', 'cuda' or 'auto' (CUDA when present, else CPU)."""
+    """`ti.init` for entry points: arch is 'cpu', 'cuda', 'gpu' or 'auto' (Taichi's choice of GPU
+    backend, CUDA, Vulkan or Metal, when one is present, else the CPU)."""
     archs = {"cpu": ti.cpu, "cuda": ti.cuda, "gpu": ti.gpu, "auto": ti.gpu}
     if arch not in archs:
         raise ValueError(f"arch must be one of {sorted(archs)}, got {arch!r}")
@@ -207,8 +224,9 @@ class ClothSim:
         self.cell_entries = ti.field(ti.i32, shape=(B, N))
         self.cell_positions = ti.Vector.field(3, ti.f32, shape=(B, N))
         # neighbour lists within neighbor_radius, reused until the cloth has moved half the margin
-        K = config.max_neighbors if config.self_collision else 1
-        self.neighbors = ti.field(ti.i32, shape=(B, N, K))
+        # the gathering solver lists each pair twice (once per particle)
+        self.list_capacity = K = config.max_neighbors * (2 if solver == "parallel" else 1)
+        self.neighbors = ti.field(ti.i32, shape=(B, N, K if config.self_collision else 1))
         self.neighbor_count = ti.field(ti.i32, shape=(B, N))
         # Neighbour lists stay valid while no pair can have closed the margin. For any reference
         # motion m, |d_i - d_j| <= |d_i - m| + |d_j - m|, so the largest displacement since the
@@ -247,6 +265,11 @@ class ClothSim:
         self.x.from_numpy(x)
         self.v.from_numpy(v)
         self.x_prev.from_numpy(x)
+        self.x_frame.from_numpy(x)
+        self.speed.fill(0.0)
+        self.moving.fill(self.n_particles)  # not settled until a frame has been stepped
+        self.gripper.fill(0.0)
+        self.gripper_target.fill(0.0)
         self.w.from_numpy(np.broadcast_to(self.inv_mass0, (self.batch, self.n_particles)).copy())
         self.grip.fill(NO_GRIPPER)
         self.anchor.fill(NO_GRIPPER)
@@ -288,12 +311,21 @@ class ClothSim:
         them rigidly from then on. Returns the number of particles taken per cloth (0: missed).
         """
         self._check_gripper(gripper)
-        points = np.asarray(points, dtype=np.float64).reshape(self.batch, -1)
-        envs = np.ones(self.batch, bool) if envs is None else np.asarray(envs, bool)
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape not in ((self.batch, 2), (self.batch, 3)):
+            raise ValueError(f"grasp points must have shape ({self.batch}, 2) or ({self.batch}, 3), "
+                             f"got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError("grasp points contain NaN or inf")
+        envs = self._env_mask(envs, "envs")
         x, grip = self.x.to_numpy(), self.grip.to_numpy()
+        busy = envs & (grip == gripper).any(axis=1)
+        if busy.any():
+            raise ValueError(f"gripper {gripper} already holds cloth in environment "
+                             f"{int(np.flatnonzero(busy)[0])}: release it before grasping again")
         w = self.w.to_numpy()
         offsets = self.grip_offset.to_numpy()
-        gripper_pos = self.gripper.to_numpy()
+        gripper_pos, targets = self.gripper.to_numpy(), self.gripper_target.to_numpy()
         taken = np.zeros(self.batch, dtype=np.int64)
         for b in np.flatnonzero(envs):
             near = np.hypot(x[b, :, 0] - points[b, 0], x[b, :, 1] - points[b, 1]) < self.config.grasp_radius
@@ -306,20 +338,32 @@ class ClothSim:
             grip[b, held] = gripper
             w[b, held] = 0.0
             offsets[b, held] = x[b, held] - centre
-            gripper_pos[b, gripper] = centre
+            gripper_pos[b, gripper] = targets[b, gripper] = centre
             taken[b] = held.sum()
         self.grip.from_numpy(grip)
         self.w.from_numpy(w)
         self.grip_offset.from_numpy(offsets)
         self.gripper.from_numpy(gripper_pos)
-        self.gripper_target.from_numpy(gripper_pos)
-        self._compute_tethers((envs & (taken > 0)).astype(np.int32))
+        self.gripper_target.from_numpy(targets)
+        self._compute_tethers((taken > 0).astype(np.int32))
         return taken
+
+    def _env_mask(self, envs, name: str) -> np.ndarray:
+        """A (B,) bool mask, all True for None; anything else is a clear error."""
+        if envs is None:
+            return np.ones(self.batch, dtype=bool)
+        mask = np.asarray(envs)
+        if mask.dtype != bool or mask.shape != (self.batch,):
+            raise ValueError(f"{name} must be a bool array of shape ({self.batch},), "
+                             f"got {mask.dtype} {mask.shape}")
+        return mask
 
     def move_gripper(self, gripper: int, targets: np.ndarray) -> None:
         """Where `gripper` of each cloth (B, 3) is at the end of the next frame (linear in between)."""
         self._check_gripper(gripper)
-        targets = np.asarray(targets, dtype=np.float32).reshape(self.batch, 3)
+        targets = np.asarray(targets, dtype=np.float32)
+        if targets.shape != (self.batch, 3):
+            raise ValueError(f"gripper targets must have shape ({self.batch}, 3), got {targets.shape}")
         if not np.isfinite(targets).all():
             raise ValueError("gripper targets contain NaN or inf")
         t = self.gripper_target.to_numpy()
@@ -332,7 +376,7 @@ class ClothSim:
     def release(self, gripper: int, envs: np.ndarray | None = None) -> None:
         """Open `gripper`: its particles get their mass back and keep the gripper's velocity."""
         self._check_gripper(gripper)
-        envs = np.ones(self.batch, bool) if envs is None else np.asarray(envs, bool)
+        envs = self._env_mask(envs, "envs")
         self._release(gripper, envs.astype(np.int32))
         self._compute_tethers(envs.astype(np.int32))
 
@@ -382,10 +426,7 @@ class ClothSim:
 
         Raises ClothSimError, naming the environment, on NaN or blow-up.
         """
-        if active is None:
-            self.active.fill(1)
-        else:
-            self.active.from_numpy(np.asarray(active, dtype=np.int32).reshape(self.batch))
+        self.active.from_numpy(self._env_mask(active, "active").astype(np.int32))
         for _ in range(frames):
             self._begin_frame()
             if self.solver == "serial":
@@ -446,7 +487,8 @@ class ClothSim:
         over the whole frame (|x_end - x_start| / frame_dt): a particle resting on another layer
         carries a velocity of about g dt inside a substep but does not move."""
         for b, g in self.gripper:
-            self.gripper[b, g] = self.gripper_target[b, g]
+            if self.active[b]:
+                self.gripper[b, g] = self.gripper_target[b, g]
         for b in range(self.batch):
             self.speed[b] = 0.0
             self.moving[b] = 0
@@ -572,7 +614,7 @@ class ClothSim:
                         # through its own cell, so no pair is listed twice
                         if all(self.cell_of(xj) == ci + off):
                             if not self.in_ring(i, j):
-                                if count < self.config.max_neighbors:
+                                if count < self.list_capacity:
                                     self.neighbors[b, i, count] = j
                                     count += 1
                                 else:
@@ -618,7 +660,8 @@ class ClothSim:
 
     @ti.func
     def self_collide_gs(self, b, i):
-        """Gauss-Seidel: resolve each pair (i, j > i) of particle i's neighbour list in place."""
+        """Gauss-Seidel: resolve each pair of particle i's neighbour list in place (each pair is
+        listed once, with one of its two particles)."""
         for k in range(self.neighbor_count[b, i]):
             j = self.neighbors[b, i, k]
             di, dj = self.contact_correction(b, i, j)
@@ -662,9 +705,7 @@ class ClothSim:
             p.z = 0.0
             t = ti.Vector([p.x - self.x_prev[b, i].x, p.y - self.x_prev[b, i].y])
             slide = t.norm()
-            if slide < self.config.static_friction * depth:
-                t = ti.Vector([0.0, 0.0])
-            else:
+            if slide >= self.config.static_friction * depth:  # kinetic: only part of t is removed
                 t *= ti.min(self.config.kinetic_friction * depth / slide, 1.0)
             p.x -= t.x
             p.y -= t.y

@@ -73,7 +73,7 @@ def test_hanging_strain(towel, towel_sim):
 def test_crumpled_drop_keeps_layers_apart():
     garment = make_garment("shirt", seed=2, spacing=COARSE)
     sim = ClothSim(garment, batch=1, config=CFG)
-    sim.grasp(0, np.array([[0.0, 0.0]]))
+    assert sim.grasp(0, np.array([[0.0, 0.0]]))[0] >= 1
     start = sim.gripper_positions()[0, 0]
     for k in range(30):
         sim.move_gripper(0, (start + [0.0, 0.0, 0.6 * (k + 1) / 30])[None])
@@ -85,6 +85,7 @@ def test_crumpled_drop_keeps_layers_apart():
     gap = non_neighbour_min_distance(garment, x)
     print(f"closest non-neighbours after a crumpled drop: {gap * 1000:.1f} mm")
     assert gap > 0.5 * CFG.thickness
+    assert not sim.neighbor_overflows()[0]
     assert x[:, 2].min() > -1e-3
 
 
@@ -94,6 +95,16 @@ def test_resting_cloth_does_not_drift(towel, towel_sim):
     sim.step(120)
     drift = np.abs(sim.positions()[0] - towel.rest_positions).max()
     assert drift < 1e-3, f"drifted {drift * 1000:.2f} mm in 2 s"
+
+
+def test_static_friction_holds_a_slow_cloth(towel, towel_sim):
+    sim = towel_sim
+    v = np.zeros((towel.n_particles, 3), np.float32)
+    v[:, 1] = 0.01
+    sim.set_state(towel.rest_positions, v)
+    sim.step(60)
+    drift = np.abs(sim.positions()[0] - towel.rest_positions).max()
+    assert drift < 1e-4, f"a cloth started at 1 cm/s slid {drift * 1000:.2f} mm"
 
 
 def test_sliding_cloth_stops(towel, towel_sim):
@@ -150,9 +161,11 @@ def test_deterministic_and_batch_independent(towel):
     batch = ClothSim(towel, batch=2, config=config)
     alone = ClothSim(towel, batch=1, config=config)
     starts = np.stack([lifted(towel, 0.2), lifted(towel, 0.1)])
-    picks, places = np.array([[0.0, 0.0], [0.1, 0.1]]), np.array([[0.2, 0.0], [-0.1, 0.0]])
+    picks = towel.rest_positions[[0, towel.n_particles // 2], :2].astype(np.float64)
+    places = np.array([[0.2, 0.0], [-0.1, 0.0]])
     batch.reset(starts)
-    pick_and_place(batch, picks, places)
+    result = pick_and_place(batch, picks, places)
+    assert result["grasped"].all() and (result["frames"] > 0).all()
     for b in range(2):
         alone.reset(starts[b])
         pick_and_place(alone, picks[b:b + 1], places[b:b + 1])
@@ -164,13 +177,52 @@ def test_deterministic_and_batch_independent(towel):
 
 
 def test_parallel_solver_same_physics(towel):
-    sim = ClothSim(towel, batch=2, config=CFG, solver="parallel")
-    sim.reset(lifted(towel, 0.3))
-    sim.step(40)
-    sim.settle(max_frames=120)
-    x = sim.positions()
-    assert np.isfinite(x).all() and x[..., 2].min() > -1e-3 and x[..., 2].max() < 3 * CFG.thickness
+    serial = ClothSim(towel, batch=1, config=CFG, solver="serial")
+    parallel = ClothSim(towel, batch=2, config=CFG, solver="parallel")
+    for sim in (serial, parallel):
+        sim.reset(lifted(towel, 0.3))
+        sim.step(60)
+    x = parallel.positions()
+    # graph colouring makes the parallel constraint sweep the serial one; on a flat drop the
+    # self-collision lists stay empty, so the two solvers agree bit for bit
+    np.testing.assert_array_equal(x[0], serial.positions()[0])
     np.testing.assert_array_equal(x[0], x[1])
+    assert x[..., 2].min() > -1e-3 and x[..., 2].max() < 3 * CFG.thickness
+    # grasp, tethers and self-collision through the parallel kernels
+    result = pick_and_place(parallel, towel.rest_positions[[0, 5], :2].astype(np.float64),
+                            np.array([[0.1, 0.1], [-0.1, 0.0]]))
+    assert result["grasped"].all()
+    assert np.isfinite(parallel.positions()).all() and parallel.positions()[..., 2].min() > -1e-3
+    assert not parallel.neighbor_overflows().any()
+
+
+def test_two_grippers_and_regrasp(towel, towel_sim):
+    sim = towel_sim
+    sim.reset()
+    a, b = towel.rest_positions[0, :2], towel.rest_positions[-1, :2]
+    assert sim.grasp(0, a[None])[0] >= 1 and sim.grasp(1, b[None])[0] >= 1
+    with pytest.raises(ValueError, match="already holds"):
+        sim.grasp(0, b[None])
+    lift = sim.gripper_positions()[0] + [0.0, 0.0, 0.1]
+    sim.move_gripper(0, lift[0][None])
+    sim.move_gripper(1, lift[1][None])
+    sim.step(10)
+    held = sim.grip.to_numpy()[0]
+    assert np.allclose(sim.positions()[0, held >= 0, 2], towel.rest_positions[held >= 0, 2] + 0.1, atol=1e-3)
+    sim.release(1)
+    assert (sim.grip.to_numpy()[0] == 1).sum() == 0 and (sim.grip.to_numpy()[0] == 0).sum() >= 1
+    sim.step(30)
+    assert np.isfinite(sim.positions()).all()
+    sim.reset()
+    assert not sim.settled()[0], "settled() must not report the previous episode"
+    np.testing.assert_array_equal(sim.gripper_positions(), 0.0)
+
+
+def test_more_iterations_run(towel):
+    sim = ClothSim(towel, batch=1, config=SimConfig(iterations=3, substeps=4))
+    sim.reset(lifted(towel, 0.2))
+    sim.step(30)
+    assert np.isfinite(sim.positions()).all() and sim.positions()[0, :, 2].min() > -1e-3
 
 
 def test_nan_raises_with_env_index(towel):
@@ -185,15 +237,41 @@ def test_nan_raises_with_env_index(towel):
 
 
 def test_bad_inputs(towel, towel_sim):
+    sim = towel_sim
+    sim.reset()
+    before = sim.positions()
     with pytest.raises(ValueError, match="shape"):
-        towel_sim.reset(np.zeros((5, 3)))
+        sim.reset(np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="velocities"):
+        sim.set_state(towel.rest_positions, np.zeros((4, 3)))
     with pytest.raises(ValueError, match="gripper"):
-        towel_sim.grasp(7, np.zeros((1, 2)))
+        sim.grasp(7, np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="shape"):
+        sim.grasp(0, np.zeros((2, 2)))
     with pytest.raises(ValueError, match="NaN"):
-        towel_sim.move_gripper(0, np.array([[np.nan, 0.0, 0.0]]))
+        sim.grasp(0, np.array([[np.nan, 0.0]]))
+    with pytest.raises(ValueError, match="bool array"):
+        sim.grasp(0, np.zeros((1, 2)), envs=np.array([1]))
+    with pytest.raises(ValueError, match="bool array"):
+        sim.release(0, envs=np.array([True, False]))
+    with pytest.raises(ValueError, match="bool array"):
+        sim.step(active=np.array([True, True]))
+    with pytest.raises(ValueError, match="NaN"):
+        sim.move_gripper(0, np.array([[np.nan, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        sim.move_gripper(0, np.zeros(3))
+    with pytest.raises(ValueError, match="picks"):
+        pick_and_place(sim, np.zeros((1, 3)), np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="places"):
+        pick_and_place(sim, np.zeros((1, 2)), np.full((1, 2), np.inf))
+    assert (sim.grip.to_numpy() == -1).all(), "a refused call must not hold anything"
+    np.testing.assert_array_equal(sim.positions(), before)
+    for bad in ({"substeps": 0}, {"thickness": 0.0}, {"damping": -1.0}, {"max_grippers": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            SimConfig(**bad)
 
 
-def test_render_mask_matches_coverage(towel_sim):
+def test_render_mask_matches_coverage():
     garment = make_garment("shirt", seed=3, spacing=COARSE)
     sim = ClothSim(garment, batch=1, config=CFG)
     sim.reset(lifted(garment, 0.2))
