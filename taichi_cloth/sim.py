@@ -190,7 +190,6 @@ class ClothSim:
         self.grip = ti.field(ti.i32, shape=(B, N))               # gripper holding the particle, or -1
         self.grip_offset = ti.Vector.field(3, ti.f32, shape=(B, N))
         self.dx = ti.Vector.field(3, ti.f32, shape=(B, N))       # parallel solver: gathered corrections
-        self.drift_now = ti.Vector.field(3, ti.f32, shape=(B, N))  # parallel solver: scratch
         self.anchor = ti.field(ti.i32, shape=(B, N))             # nearest held particle, or -1
         self.anchor_dist = ti.field(ti.f32, shape=(B, N))        # rest-mesh distance to it, m
         # garment data shared by all cloths
@@ -230,13 +229,13 @@ class ClothSim:
         self.neighbor_count = ti.field(ti.i32, shape=(B, N))
         # Neighbour lists stay valid while no pair can have closed the margin. For any reference
         # motion m, |d_i - d_j| <= |d_i - m| + |d_j - m|, so the largest displacement since the
-        # lists were built, relative to the cloth's mean displacement, bounds every pair's relative
-        # motion: a cloth carried or swinging as a whole keeps its lists.
+        # lists were built, relative to that of one reference particle near the middle of the
+        # garment, bounds every pair's relative motion: a cloth carried or falling as a whole keeps
+        # its lists.
+        self.reference = int(np.argmin(np.linalg.norm(rest - rest.mean(axis=0), axis=1)))
         self.x_build = ti.Vector.field(3, ti.f32, shape=(B, N))  # positions when the lists were built
-        self.drift = ti.field(ti.f32, shape=B)                   # max_i |d_i - m| since then
-        self.drift_ref = ti.Vector.field(3, ti.f32, shape=B)     # m: mean displacement since then
-        self.last_move = ti.field(ti.f32, shape=B)               # largest relative motion of a substep
-        self.mean_move = ti.Vector.field(3, ti.f32, shape=B)     # mean motion of the last substep
+        self.drift = ti.field(ti.f32, shape=B)                   # max_i |d_i - d_reference| since then
+        self.last_move = ti.field(ti.f32, shape=B)               # the same over the last substep
 
         self.rest.from_numpy(garment.rest_positions.astype(np.float32))
         self.w0.from_numpy(self.inv_mass0)
@@ -275,9 +274,7 @@ class ClothSim:
         self.anchor.fill(NO_GRIPPER)
         self.drift.fill(1e9)  # forces a neighbour search on the next substep
         self.overflow.fill(0)
-        self.drift_ref.fill(0.0)
         self.last_move.fill(0.0)
-        self.mean_move.fill(0.0)
 
     def _batched(self, a: np.ndarray, name: str) -> np.ndarray:
         a = np.asarray(a, dtype=np.float32)
@@ -681,6 +678,12 @@ class ClothSim:
         self.dx[b, i] = total / ti.max(count, 1)
 
     @ti.func
+    def reference_motion(self, b):
+        """The reference particle's motion in this substep and since the lists were built."""
+        r = self.reference
+        return self.x[b, r] - self.x_prev[b, r], self.x[b, r] - self.x_build[b, r]
+
+    @ti.func
     def lists_expired(self, b):
         """A pair may have closed the margin: 2 x (drift so far + one more substep)."""
         return 2.0 * (self.drift[b] + self.last_move[b]) > self.config.neighbor_margin * self.config.thickness
@@ -692,7 +695,6 @@ class ClothSim:
             self.find_neighbors(b, i)
             self.x_build[b, i] = self.x[b, i]
         self.drift[b] = 0.0
-        self.drift_ref[b] = ti.Vector([0.0, 0.0, 0.0])
         self.rebuild_count[b] += 1
 
     @ti.func
@@ -743,18 +745,12 @@ class ClothSim:
                             self.self_collide_gs(b, i)
                     for i in range(self.n_particles):
                         self.collide_ground(b, i)
-                    move_ref, drift_ref = self.mean_move[b], self.drift_ref[b]
-                    move_sum, drift_sum = ti.Vector([0.0, 0.0, 0.0]), ti.Vector([0.0, 0.0, 0.0])
+                    move_ref, drift_ref = self.reference_motion(b)
                     largest_move, largest_drift = 0.0, 0.0
                     for i in range(self.n_particles):
                         move = self.update_velocity(b, i, dt)
-                        drift = self.x[b, i] - self.x_build[b, i]
-                        move_sum += move
-                        drift_sum += drift
                         largest_move = ti.max(largest_move, (move - move_ref).norm())
-                        largest_drift = ti.max(largest_drift, (drift - drift_ref).norm())
-                    self.mean_move[b] = move_sum / self.n_particles
-                    self.drift_ref[b] = drift_sum / self.n_particles
+                        largest_drift = ti.max(largest_drift, (self.x[b, i] - self.x_build[b, i] - drift_ref).norm())
                     self.last_move[b] = largest_move
                     self.drift[b] = largest_drift
 
@@ -802,7 +798,6 @@ class ClothSim:
         for b in range(self.batch):
             if self.rebuild[b]:
                 self.drift[b] = 0.0
-                self.drift_ref[b] = ti.Vector([0.0, 0.0, 0.0])
                 self.rebuild_count[b] += 1
 
     @ti.kernel
@@ -824,21 +819,12 @@ class ClothSim:
         for b, i in self.x:
             if self.active[b]:
                 self.collide_ground(b, i)
-                move = self.update_velocity(b, i, self.config.dt)
-                drift = self.x[b, i] - self.x_build[b, i]
-                ti.atomic_max(self.last_move[b], (move - self.mean_move[b]).norm())
-                ti.atomic_max(self.drift[b], (drift - self.drift_ref[b]).norm())
-                self.dx[b, i] = move  # scratch, summed below
-                self.drift_now[b, i] = drift
-        for b in range(self.batch):
+        for b, i in self.x:
             if self.active[b]:
-                move_sum, drift_sum = ti.Vector([0.0, 0.0, 0.0]), ti.Vector([0.0, 0.0, 0.0])
-                for i in range(self.n_particles):
-                    move_sum += self.dx[b, i]
-                    drift_sum += self.drift_now[b, i]
-                    self.dx[b, i] = ti.Vector([0.0, 0.0, 0.0])
-                self.mean_move[b] = move_sum / self.n_particles
-                self.drift_ref[b] = drift_sum / self.n_particles
+                move_ref, drift_ref = self.reference_motion(b)
+                move = self.update_velocity(b, i, self.config.dt)
+                ti.atomic_max(self.last_move[b], (move - move_ref).norm())
+                ti.atomic_max(self.drift[b], (self.x[b, i] - self.x_build[b, i] - drift_ref).norm())
 
     # ------------------------------------------------------------ measures
     def edge_strain(self) -> np.ndarray:
