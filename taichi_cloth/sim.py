@@ -49,7 +49,7 @@ class SimConfig:
     static_friction: float = 0.8       # Coulomb mu_s against the table
     kinetic_friction: float = 0.6      # Coulomb mu_k against the table
     max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
-    neighbor_margin: float = 2.0       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
+    neighbor_margin: float = 1.5       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
     max_neighbors: int = 96            # neighbour list capacity per particle (see neighbor_overflows)
     grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
     max_grippers: int = 2              # grippers per cloth

@@ -135,9 +135,6 @@ def test_grasp_follows_gripper(towel, towel_sim):
         assert error < 1e-3
 
 
-@pytest.mark.xfail(strict=True, reason="known gap of issue 2: the released point lands 1-3 cm "
-                   "(2.2 cm here) from where the gripper put it: the gripper, kinematic, presses the "
-                   "held cloth into the pile beneath it, which pushes it away on release")
 def test_placed_point_lands_near_place_point(towel, towel_sim):
     sim = towel_sim
     sim.reset()
