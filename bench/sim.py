@@ -27,7 +27,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_cloth.garments import make_garment, make_square
-from taichi_cloth.primitive import PickPlaceConfig, pick_and_place
+from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, init_taichi
 
 

@@ -4,7 +4,8 @@ One substep, in order (each stage is a `ti.func` with the equation it implements
 
     predict         v += g dt, damping, speed clamp, x* = x + v dt   (grasped particles follow their gripper)
     solve_distance  XPBD distance constraints: stretch on mesh edges, bending across adjacent triangles
-    self_collide    particle-particle repulsion with friction, found through a spatial hash
+    solve_tether    while held: each particle within its rest-mesh distance of the nearest held one
+    self_collide    particle-particle repulsion with Coulomb friction, pairs from a spatial hash
     collide_ground  table contact with position-based Coulomb friction
     update_velocity v = (x* - x) / dt
 
@@ -17,11 +18,9 @@ CPU), and self-collision gathers its corrections per particle (Jacobi) instead o
 Nothing runs at import: call `ti.init(arch=...)` first (see `init_taichi`).
 """
 
-import dataclasses
 import math
-from dataclasses import dataclass
-
 import typing
+from dataclasses import dataclass
 
 import numpy as np
 import taichi as ti
@@ -222,8 +221,7 @@ class ClothSim:
         self.cell_start = ti.field(ti.i32, shape=(B, H + 1))
         self.cell_entries = ti.field(ti.i32, shape=(B, N))
         self.cell_positions = ti.Vector.field(3, ti.f32, shape=(B, N))
-        # neighbour lists within neighbor_radius, reused until the cloth has moved half the margin
-        # the gathering solver lists each pair twice (once per particle)
+        # neighbour lists within neighbor_radius; the gathering solver lists each pair twice
         self.list_capacity = K = config.max_neighbors * (2 if solver == "parallel" else 1)
         self.neighbors = ti.field(ti.i32, shape=(B, N, K if config.self_collision else 1))
         self.neighbor_count = ti.field(ti.i32, shape=(B, N))
@@ -368,6 +366,7 @@ class ClothSim:
         self.gripper_target.from_numpy(t)
 
     def gripper_positions(self) -> np.ndarray:
+        """(B, G, 3) gripper positions at the end of the last frame (or where they grasped), m."""
         return self.gripper.to_numpy()
 
     def release(self, gripper: int, envs: np.ndarray | None = None) -> None:
@@ -834,6 +833,3 @@ class ClothSim:
         rest = np.linalg.norm(self.garment.rest_positions[e[:, 0]] - self.garment.rest_positions[e[:, 1]], axis=1)
         length = np.linalg.norm(x[:, e[:, 0]] - x[:, e[:, 1]], axis=2)
         return (length / rest - 1.0).max(axis=1)
-
-    def replace(self, **changes) -> SimConfig:
-        return dataclasses.replace(self.config, **changes)
