@@ -10,7 +10,9 @@ one and see what it does. Outputs go to `outputs/demo_<category>.{png,mp4}`.
 """
 import argparse
 import dataclasses
+import inspect
 import os
+import re
 import time
 
 import cv2
@@ -22,14 +24,23 @@ from .render import Renderer, flat_area
 from .sim import ClothSim, SimConfig, init_taichi
 
 
+def field_comments(cls) -> dict[str, str]:
+    """The comment after each field of a dataclass's source: `name: type = default  # comment`."""
+    pattern = re.compile(r"^\s+(\w+): [\w.]+ = [^#]+#\s*(.+)$")
+    return {m.group(1): m.group(2) for m in map(pattern.match, inspect.getsource(cls).splitlines()) if m}
+
+
 def add_config_flags(parser: argparse.ArgumentParser, cls, prefix: str = "") -> None:
-    """One flag per dataclass field, typed and defaulted from the field."""
+    """One flag per dataclass field, typed and defaulted from the field, its comment as help."""
+    comments = field_comments(cls)
     for field in dataclasses.fields(cls):
         flag = "--" + prefix + field.name.replace("_", "-")
+        help_text = comments.get(field.name, "") + " (default: %(default)s)"
         if field.type in (bool, "bool"):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default,
+                                help=comments.get(field.name))
         else:
-            parser.add_argument(flag, type=type(field.default), default=field.default)
+            parser.add_argument(flag, type=type(field.default), default=field.default, help=help_text)
 
 
 def config_from_args(args: argparse.Namespace, cls, prefix: str = ""):

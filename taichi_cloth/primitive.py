@@ -13,12 +13,22 @@ from .sim import ClothSim
 
 @dataclass(frozen=True)
 class PickPlaceConfig:
+    """Heights and speeds of the primitive (the gripper eases in and out of every segment)."""
     lift_height: float = 0.25      # m above the table while carrying
-    place_height: float = 0.04     # m above the table where the gripper opens (reference 0.08: lands 2-8 cm off)
+    place_height: float = 0.04     # m above the table where the gripper opens (reference: 0.08)
     lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)
     move_speed: float = 0.3        # m/s, mean horizontal speed while carrying
     max_settle_frames: int = 90    # frames of settling at most after the release
     gripper: int = 0               # which gripper of the simulator does the work
+
+    def __post_init__(self):
+        if not (0 <= self.place_height < self.lift_height):
+            raise ValueError(f"need 0 <= place_height < lift_height, got {self.place_height} and "
+                             f"{self.lift_height}")
+        if not (self.lift_speed > 0 and self.move_speed > 0):
+            raise ValueError(f"speeds must be > 0, got lift {self.lift_speed}, move {self.move_speed}")
+        if self.max_settle_frames < 0:
+            raise ValueError(f"max_settle_frames must be >= 0, got {self.max_settle_frames}")
 
 
 def smoothstep(t: np.ndarray) -> np.ndarray:

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from taichi_cloth.garments import CATEGORIES, make_garment
-from taichi_cloth.primitive import pick_and_place
+from taichi_cloth.primitive import PickPlaceConfig, pick_and_place
 from taichi_cloth.render import Renderer, flat_area
 from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig, two_ring
 
@@ -273,6 +273,10 @@ def test_bad_inputs(towel, towel_sim):
     for bad in ({"substeps": 0}, {"thickness": 0.0}, {"damping": -1.0}, {"max_grippers": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             SimConfig(**bad)
+    with pytest.raises(ValueError, match="place_height"):
+        PickPlaceConfig(place_height=0.3)
+    with pytest.raises(ValueError, match="speeds"):
+        PickPlaceConfig(move_speed=0.0)
 
 
 def test_render_mask_matches_coverage():
