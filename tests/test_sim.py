@@ -97,22 +97,23 @@ def test_resting_cloth_does_not_drift(towel, towel_sim):
     assert drift < 1e-3, f"drifted {drift * 1000:.2f} mm in 2 s"
 
 
+def slide_flat(sim, garment, velocity_xy, frames=60):
+    """Start the flat garment sliding on the table at `velocity_xy` (m/s) and step."""
+    v = np.zeros((garment.n_particles, 3), np.float32)
+    v[:, :2] = velocity_xy
+    sim.set_state(garment.rest_positions, v)
+    sim.step(frames)
+
+
 def test_static_friction_holds_a_slow_cloth(towel, towel_sim):
-    sim = towel_sim
-    v = np.zeros((towel.n_particles, 3), np.float32)
-    v[:, 1] = 0.01
-    sim.set_state(towel.rest_positions, v)
-    sim.step(60)
-    drift = np.abs(sim.positions()[0] - towel.rest_positions).max()
+    slide_flat(towel_sim, towel, (0.0, 0.01))
+    drift = np.abs(towel_sim.positions()[0] - towel.rest_positions).max()
     assert drift < 1e-4, f"a cloth started at 1 cm/s slid {drift * 1000:.2f} mm"
 
 
 def test_sliding_cloth_stops(towel, towel_sim):
     sim = towel_sim
-    v = np.zeros((towel.n_particles, 3), np.float32)
-    v[:, 0] = 0.5
-    sim.set_state(towel.rest_positions, v)
-    sim.step(60)
+    slide_flat(sim, towel, (0.5, 0.0))
     moved = sim.positions()[0, :, 0].mean() - towel.rest_positions[:, 0].mean()
     assert np.abs(sim.velocities()).max() < 0.01, "still sliding after 1 s"
     # Coulomb: v^2 / (2 mu_k g) = 2.1 cm; allow for the static phase and the first substeps
