@@ -66,7 +66,13 @@ def main(argv=None) -> None:
     renderer = Renderer(garment.faces, garment.n_particles, batch=1, resolution=args.resolution,
                         layer=garment.layer)
     area = flat_area(garment.rest_positions, garment.faces)
-    window = LiveView(garment) if args.gui else None
+    window = None
+    if args.gui:
+        try:
+            window = LiveView(garment)
+        except Exception as error:  # Taichi raises RuntimeError without a display or Vulkan
+            raise SystemExit(f"--gui could not open a GGUI window ({error}); it needs a display. "
+                             "Without --gui the demo writes a PNG strip and an MP4 instead.")
     frames, strip = [], []
 
     def show(label: str) -> None:
