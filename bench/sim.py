@@ -31,6 +31,16 @@ from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, init_taichi
 
 
+def best_of_three(run) -> float:
+    """The shortest wall time of three calls of `run`, s."""
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
 def bare_gauss_seidel(garment, colored: bool, sweeps: int = 200) -> float:
     """Constraint projections per second of the plainest serial distance loop (the baseline),
     over the same constraints as the simulator, in mesh order or in the simulator's colour order
@@ -60,12 +70,7 @@ def bare_gauss_seidel(garment, colored: bool, sweeps: int = 200) -> float:
                         x[j] = x[j] + corr
 
     sweep(1)
-    best = float("inf")
-    for _ in range(3):
-        start = time.perf_counter()
-        sweep(sweeps)
-        best = min(best, time.perf_counter() - start)
-    return len(pairs) * sweeps / best
+    return len(pairs) * sweeps / best_of_three(lambda: sweep(sweeps))
 
 
 @ti.data_oriented
@@ -84,12 +89,7 @@ def solver_rate(garment, config, sweeps: int = 300) -> float:
     """Constraint projections per second of the simulator's own constraint stage, best of 3."""
     sim = TimedSim(garment, batch=1, config=config)
     sim.sweep_constraints(1)
-    best = float("inf")
-    for _ in range(3):
-        start = time.perf_counter()
-        sim.sweep_constraints(sweeps)
-        best = min(best, time.perf_counter() - start)
-    return sim.n_constraints * sweeps / best
+    return sim.n_constraints * sweeps / best_of_three(lambda: sim.sweep_constraints(sweeps))
 
 
 def dropped(garment, height=0.3):

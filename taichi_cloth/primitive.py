@@ -68,7 +68,7 @@ def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
             raise ValueError(f"{name} must have shape ({B}, 2), got {points.shape}")
         if not np.isfinite(points).all():
             raise ValueError(f"{name} contain NaN or inf")
-    envs = sim._env_mask(envs, "envs")
+    envs = sim.env_mask(envs)
     g = config.gripper
     grasped = sim.grasp(g, picks, envs) > 0
     start = sim.gripper_positions()[:, g]

@@ -175,7 +175,6 @@ class ClothSim:
                                      np.full(len(bend), config.bend_compliance)])
         order, offsets = color_constraints(pairs, N)
         pairs, compliance = pairs[order], compliance[order]
-        self.n_stretch, self.n_bend = len(stretch), len(bend)
         self.n_constraints = C = len(pairs)
         self.color_offsets = offsets.tolist()
         self.inv_mass0 = (1.0 / particle_masses(garment, config.density)).astype(np.float32)
@@ -192,7 +191,6 @@ class ClothSim:
         self.anchor = ti.field(ti.i32, shape=(B, N))             # nearest held particle, or -1
         self.anchor_dist = ti.field(ti.f32, shape=(B, N))        # rest-mesh distance to it, m
         # garment data shared by all cloths
-        self.rest = ti.Vector.field(3, ti.f32, shape=N)
         self.w0 = ti.field(ti.f32, shape=N)
         self.pair = ti.Vector.field(2, ti.i32, shape=C)
         # tether distances run along the mesh edges and the bending pairs of one layer: the extra
@@ -235,7 +233,6 @@ class ClothSim:
         self.drift = ti.field(ti.f32, shape=B)                   # max_i |d_i - d_reference| since then
         self.last_move = ti.field(ti.f32, shape=B)               # the same over the last substep
 
-        self.rest.from_numpy(garment.rest_positions.astype(np.float32))
         self.w0.from_numpy(self.inv_mass0)
         self.pair.from_numpy(pairs)
         self.rest_length.from_numpy(np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1)
@@ -312,7 +309,7 @@ class ClothSim:
                              f"got {points.shape}")
         if not np.isfinite(points).all():
             raise ValueError("grasp points contain NaN or inf")
-        envs = self._env_mask(envs, "envs")
+        envs = self.env_mask(envs, "envs")
         x, grip = self.x.to_numpy(), self.grip.to_numpy()
         busy = envs & (grip == gripper).any(axis=1)
         if busy.any():
@@ -343,7 +340,7 @@ class ClothSim:
         self._compute_tethers((taken > 0).astype(np.int32))
         return taken
 
-    def _env_mask(self, envs, name: str) -> np.ndarray:
+    def env_mask(self, envs, name: str = "envs") -> np.ndarray:
         """A (B,) bool mask, all True for None; anything else is a clear error."""
         if envs is None:
             return np.ones(self.batch, dtype=bool)
@@ -372,7 +369,7 @@ class ClothSim:
     def release(self, gripper: int, envs: np.ndarray | None = None) -> None:
         """Open `gripper`: its particles get their mass back and keep the gripper's velocity."""
         self._check_gripper(gripper)
-        envs = self._env_mask(envs, "envs")
+        envs = self.env_mask(envs, "envs")
         self._release(gripper, envs.astype(np.int32))
         self._compute_tethers(envs.astype(np.int32))
 
@@ -422,7 +419,7 @@ class ClothSim:
 
         Raises ClothSimError, naming the environment, on NaN or blow-up.
         """
-        self.active.from_numpy(self._env_mask(active, "active").astype(np.int32))
+        self.active.from_numpy(self.env_mask(active, "active").astype(np.int32))
         for _ in range(frames):
             self._begin_frame()
             if self.solver == "serial":
