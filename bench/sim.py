@@ -5,7 +5,8 @@
     python bench/sim.py --json --arch cuda --envs 256
 
 Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
-self-collision on.
+self-collision on. Then `hang_*` rows: the largest edge strain of a towel held at a corner and a
+shirt held at a sleeve cuff for 2 s, at several particle spacings.
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
   constraint stage (serial sweeps, best of 3), next to a bare serial Gauss-Seidel distance loop in
@@ -160,6 +161,29 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     return row
 
 
+def hanging_strain(garment, held: int, seconds: float = 2.0) -> float:
+    """Largest edge strain after hanging `seconds` from particle `held`, 0.8 m above the table."""
+    sim = ClothSim(garment, batch=1, config=SimConfig())
+    sim.reset(dropped(garment, 0.8))
+    sim.grasp(0, sim.positions()[0, held][None, :2])
+    sim.move_gripper(0, sim.gripper_positions()[:, 0])
+    sim.step(int(round(seconds / sim.config.frame_dt)))
+    return float(sim.edge_strain()[0])
+
+
+def hanging_rows() -> list[dict]:
+    """Towels held at a corner and shirts at a sleeve cuff, at test, task and default spacings."""
+    rows = []
+    for category, spacing in (("towel", 0.03), ("towel", 0.015), ("shirt", 0.02), ("shirt", 0.015)):
+        g = make_garment(category, seed=0, spacing=spacing)
+        r = g.rest_positions
+        held = int(np.argmin(r[:, 0] + r[:, 1]) if category == "towel" else np.argmax(r[:, 0]))
+        rows.append({"scene": f"hang_{category}", "spacing": spacing, "particles": g.n_particles,
+                     "held_at": "corner" if category == "towel" else "sleeve cuff",
+                     "max_edge_strain": round(hanging_strain(g, held), 3)})
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", action="store_true", help="print one JSON object per line")
@@ -178,6 +202,7 @@ def main():
                             np.array([-0.15, 0.0])))
     rows.append(bench_scene("shirt", make_garment("shirt"), config, args.envs, arch, np.array([0.2, 0.05]),
                             np.array([-0.1, 0.05])))
+    rows += hanging_rows()
     for row in rows:
         row["cpu_cores"] = os.cpu_count()
         print(json.dumps(row) if args.json else row, flush=True)

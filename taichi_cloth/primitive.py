@@ -37,20 +37,23 @@ def smoothstep(t: np.ndarray) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
+def segment(a: np.ndarray, b: np.ndarray, speed: float, frame_dt: float) -> np.ndarray:
+    """Per-frame points (T, 3) from `a` (excluded) to `b` (included) at mean `speed`, eased."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    n = max(1, int(np.ceil(np.linalg.norm(b - a) / speed / frame_dt)))
+    s = smoothstep(np.arange(1, n + 1) / n)[:, None]
+    return a + s * (b - a)
+
+
 def gripper_path(start: np.ndarray, place_xy: np.ndarray, config: PickPlaceConfig,
                  frame_dt: float) -> np.ndarray:
     """Waypoints per frame (T, 3) from the grasp point: up, across, down."""
     lift_top = np.array([start[0], start[1], max(config.lift_height, start[2])])
     above_place = np.array([place_xy[0], place_xy[1], lift_top[2]])
     lowered = np.array([place_xy[0], place_xy[1], config.place_height])
-    frames = []
-    for a, b, speed in ((start, lift_top, config.lift_speed),
-                        (lift_top, above_place, config.move_speed),
-                        (above_place, lowered, config.lift_speed)):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / speed / frame_dt)))
-        s = smoothstep(np.arange(1, n + 1) / n)[:, None]
-        frames.append(a + s * (b - a))
-    return np.concatenate(frames)
+    return np.concatenate([segment(start, lift_top, config.lift_speed, frame_dt),
+                           segment(lift_top, above_place, config.move_speed, frame_dt),
+                           segment(above_place, lowered, config.lift_speed, frame_dt)])
 
 
 def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,

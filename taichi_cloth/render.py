@@ -119,7 +119,7 @@ class Renderer:
     Positions are a Taichi vec3 field of shape (batch, n_particles), or a numpy
     array (batch, n_particles, 3), or (n_particles, 3) for a single cloth (the
     results then have a leading axis of length 1). ``layer`` (n_particles,) marks
-    front particles 1 and back particles 0; the back is drawn darker.
+    back particles 0 (a garment's ``layer``: 1 front, 2 seam); faces touching the back are darker.
     """
 
     def __init__(
@@ -166,9 +166,9 @@ class Renderer:
 
         self._faces = ti.Vector.field(3, ti.i32, shape=self.n_faces)
         self._faces.from_numpy(faces.astype(np.int32))
-        # 1 for a face whose three particles are on the front layer, 0 on the back.
+        # 0 for a face with a back-layer particle, 1 otherwise (front layer and seams, layer 2)
         self._face_side = ti.field(ti.f32, shape=self.n_faces)
-        self._face_side.from_numpy(layer[faces].mean(axis=1).astype(np.float32))
+        self._face_side.from_numpy((layer[faces] != 0).all(axis=1).astype(np.float32))
 
         image = (self.batch, self.resolution, self.resolution)
         self._positions = ti.Vector.field(3, ti.f32, shape=(self.batch, self.n_particles))

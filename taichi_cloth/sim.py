@@ -247,29 +247,39 @@ class ClothSim:
         self.reset()
 
     # ------------------------------------------------------------------ state
-    def reset(self, positions: np.ndarray | None = None) -> None:
-        """All cloths to `positions` ((N,3) or (B,N,3); default the flat rest pose), at rest, released."""
+    def reset(self, positions: np.ndarray | None = None, envs: np.ndarray | None = None) -> None:
+        """Cloths to `positions` ((N,3) or (B,N,3); default the flat rest pose), at rest, released."""
         x = self.garment.rest_positions if positions is None else positions
-        self.set_state(x)
+        self.set_state(x, envs=envs)
 
-    def set_state(self, positions: np.ndarray, velocities: np.ndarray | None = None) -> None:
-        """Set every cloth's positions (and velocities, default zero); grippers are released."""
+    def set_state(self, positions: np.ndarray, velocities: np.ndarray | None = None,
+                  envs: np.ndarray | None = None) -> None:
+        """Set the positions (and velocities, default zero) of every cloth, or of those where
+        `envs` (B,) is true; their grippers are released. Other cloths are left exactly as they were."""
         x = self._batched(positions, "positions")
         v = np.zeros_like(x) if velocities is None else self._batched(velocities, "velocities")
-        self.x.from_numpy(x)
-        self.v.from_numpy(v)
-        self.x_prev.from_numpy(x)
-        self.x_frame.from_numpy(x)
-        self.speed.fill(0.0)
-        self.moving.fill(self.n_particles)  # not settled until a frame has been stepped
-        self.gripper.fill(0.0)
-        self.gripper_target.fill(0.0)
-        self.w.from_numpy(np.broadcast_to(self.inv_mass0, (self.batch, self.n_particles)).copy())
-        self.grip.fill(NO_GRIPPER)
-        self.anchor.fill(NO_GRIPPER)
-        self.drift.fill(1e9)  # forces a neighbour search on the next substep
-        self.overflow.fill(0)
-        self.last_move.fill(0.0)
+        envs = self.env_mask(envs, "envs")
+        B, N = self.batch, self.n_particles
+        fresh = {  # field: its value for a freshly set cloth, (B, ...) broadcastable
+            self.x: x, self.v: v, self.x_prev: x, self.x_frame: x,
+            self.speed: np.zeros(B, np.float32),
+            self.moving: np.full(B, N, np.int32),  # not settled until a frame has been stepped
+            self.gripper: np.zeros((B, self.config.max_grippers, 3), np.float32),
+            self.gripper_target: np.zeros((B, self.config.max_grippers, 3), np.float32),
+            self.w: np.broadcast_to(self.inv_mass0, (B, N)),
+            self.grip: np.full((B, N), NO_GRIPPER, np.int32),
+            self.anchor: np.full((B, N), NO_GRIPPER, np.int32),
+            self.drift: np.full(B, 1e9, np.float32),  # forces a neighbour search on the next substep
+            self.overflow: np.zeros(B, np.int32),
+            self.last_move: np.zeros(B, np.float32),
+        }
+        for f, value in fresh.items():
+            if envs.all():
+                f.from_numpy(np.ascontiguousarray(value))
+            else:
+                current = f.to_numpy()
+                current[envs] = np.broadcast_to(value, current.shape)[envs]
+                f.from_numpy(current)
 
     def _batched(self, a: np.ndarray, name: str) -> np.ndarray:
         a = np.asarray(a, dtype=np.float32)

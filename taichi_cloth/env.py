@@ -1,0 +1,500 @@
+"""Cloth unfolding as a Gymnasium environment: one pick-and-place per step, reward from coverage.
+
+    import gymnasium as gym, taichi_cloth
+    env = gym.make("ClothUnfold-v0", category="shirt")   # assets/tasks/shirt-test.npz
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+
+    envs = gym.make_vec("ClothUnfold-v0", num_envs=4, vectorization_mode="vector_entry_point")
+
+Observation: a Dict of `rgb` (H, W, 3) uint8, `depth` (H, W) float32 metres above the table and
+`mask` (H, W) uint8 (1 on cloth), from the top-down camera over the square workspace. Action: a
+Box of 4 floats, pick (x, y) and place (x, y) on the table, metres. A step grasps the top layer at
+the pick point, lifts, carries, lowers, releases and lets the cloth settle (`primitive.py`).
+
+Reward (the paper's, from coverage c = projected area / flat area): on a step that raised the
+coverage, +20 * (c_t - c_{t-1}), or +5 instead when c_t > 0.9; otherwise -1. The variants differ
+in when success ends the episode:
+    "threshold"  (default) ends on an improving step that reaches c > 0.95
+    "over"       never ends on coverage: keeps going past 0.95 until the step limit
+    "immediate"  ends on the first step that leaves c > 0.95, improving or not
+The episode is truncated after `max_steps` steps and terminated when part of the cloth leaves
+the view or no cloth is visible to pick; `info["end_reason"]` says which.
+
+`ClothUnfoldVectorEnv` runs B environments in one simulator (B pick-and-places simulated
+together, one cloth per core on the CPU). Each sub-environment gives exactly the results of a
+single environment seeded the same way. It resets an ended sub-environment on the next step
+(Gymnasium's NEXT_STEP autoreset: that step's action is ignored and its reward is 0).
+"""
+import math
+from pathlib import Path
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import taichi as ti
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from .garments import CATEGORIES
+from .primitive import PickPlaceConfig, pick_and_place
+from .render import Camera, Renderer, flat_area
+from .sim import ClothSim, SimConfig, init_taichi
+from .tasks import TaskSet, default_task_file, load_tasks
+
+REWARDS = ("threshold", "over", "immediate")
+SUCCESS_COVERAGE = 0.95   # coverage that counts as unfolded
+BONUS_COVERAGE = 0.9      # above this an improving step earns BONUS_REWARD instead of the gain
+BONUS_REWARD = 5.0
+GAIN_REWARD = 20.0        # reward per unit of coverage gained
+FAIL_REWARD = -1.0        # a step that did not raise the coverage
+CAMERA_HEIGHT = 2.0       # m above the table (as in the reference); depth is clipped to it
+END_REASONS = ("success", "max_steps", "out_of_view", "no_cloth_visible")
+CATEGORY_COLOURS = {"shirt": (0.85, 0.35, 0.25), "pants": (0.25, 0.45, 0.85),
+                    "jumpsuit": (0.3, 0.7, 0.4), "skirt": (0.8, 0.6, 0.2),
+                    "dress": (0.7, 0.35, 0.75), "towel": (0.9, 0.9, 0.85)}
+
+
+def coverage_reward(previous: np.ndarray, coverage: np.ndarray, variant: str = "threshold"
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(reward, improved, success) per environment for one step from `previous` to `coverage`."""
+    if variant not in REWARDS:
+        raise ValueError(f"reward must be one of {REWARDS}, got {variant!r}")
+    improved = coverage > previous
+    reward = np.where(improved, np.where(coverage > BONUS_COVERAGE, BONUS_REWARD,
+                                         GAIN_REWARD * (coverage - previous)), FAIL_REWARD)
+    above = coverage > SUCCESS_COVERAGE
+    success = {"threshold": improved & above, "over": np.zeros_like(above),
+               "immediate": above}[variant]
+    return reward.astype(np.float64), improved, success
+
+
+def _ensure_taichi(arch: str) -> None:
+    """Initialise Taichi unless the program has done so (a second ti.init would wipe its fields)."""
+    if ti.lang.impl.get_runtime().prog is None:
+        init_taichi(arch, offline_cache=True)
+
+
+class _Episodes:
+    """B cloth-unfolding episodes over one simulator: the machinery both environments share."""
+
+    def __init__(self, batch: int, category: str | None, tasks, resolution: int, max_steps: int,
+                 reward: str, sim_config: SimConfig | None, pick_place: PickPlaceConfig,
+                 arch: str, render_resolution: int):
+        if category is not None and category not in CATEGORIES:
+            raise ValueError(f"unknown category {category!r}; choose one of {CATEGORIES}")
+        if reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
+        if int(max_steps) != max_steps or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        if isinstance(tasks, TaskSet):
+            if category is not None and tasks.garment.category != category:
+                raise ValueError(f"the task set holds {tasks.garment.category} tasks, but category "
+                                 f"{category!r} was asked for")
+            self.tasks = tasks
+        else:
+            path = default_task_file(category or "shirt") if tasks is None else Path(tasks)
+            self.tasks = load_tasks(path, category)
+        _ensure_taichi(arch)
+        garment = self.tasks.garment
+        self.garment, self.batch = garment, batch
+        self.max_steps, self.reward_variant = int(max_steps), reward
+        self.pick_place = pick_place
+        self.sim_config = self.tasks.sim_config if sim_config is None else sim_config
+        self.workspace = float(self.tasks.meta.get("workspace", 1.44))
+        self.sim = ClothSim(garment, batch, self.sim_config)
+        colour = CATEGORY_COLOURS.get(garment.category, CATEGORY_COLOURS["shirt"])
+        self.camera = Camera(resolution, self.workspace)
+        self.renderer = Renderer(garment.faces, garment.n_particles, batch, resolution,
+                                 self.workspace, colour=colour, layer=garment.layer)
+        self.render_resolution, self._colour = render_resolution, colour
+        self._frame_renderer = None  # made on the first render()
+        self.flat_area = flat_area(garment.rest_positions, garment.faces, self.workspace)
+        half = self.workspace / 2
+        self.action_bound = float(np.float32(half))  # what the float32 Box admits
+        self.single_action_space = spaces.Box(-half, half, shape=(4,), dtype=np.float32)
+        R = resolution
+        self.single_observation_space = spaces.Dict({
+            "rgb": spaces.Box(0, 255, (R, R, 3), np.uint8),
+            "depth": spaces.Box(0.0, CAMERA_HEIGHT, (R, R), np.float32),
+            "mask": spaces.Box(0, 1, (R, R), np.uint8)})
+        B = batch
+        self.task_index = np.full(B, -1, dtype=np.int64)
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.coverage = np.zeros(B)
+        self.initial_coverage = np.zeros(B)
+        self.ended = np.zeros(B, dtype=bool)
+        self.end_reason = np.full(B, None, dtype=object)
+        self.last_action = np.full((B, 4), np.nan)
+        self._images = None
+
+    # ------------------------------------------------------------------ input checks
+    def check_actions(self, actions, envs: np.ndarray) -> np.ndarray:
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.batch, 4):
+            raise ValueError(f"action must have shape {(4,) if self.batch == 1 else (self.batch, 4)}"
+                             f" (pick x, pick y, place x, place y in metres), got {np.shape(actions)}")
+        for b in np.flatnonzero(envs):
+            where = "" if self.batch == 1 else f"environment {b}: "
+            if not np.isfinite(a[b]).all():
+                raise ValueError(f"{where}action {a[b].tolist()} contains NaN or inf")
+            if (np.abs(a[b]) > self.action_bound).any():
+                raise ValueError(f"{where}action {a[b].tolist()} leaves the workspace: pick and place "
+                                 f"x and y must lie in [-{self.action_bound:.4g}, "
+                                 f"{self.action_bound:.4g}] m")
+        return a
+
+    def check_task_index(self, index) -> int:
+        if isinstance(index, (bool, np.bool_)) or int(index) != index or not 0 <= index < len(self.tasks):
+            raise ValueError(f"task_index must be an integer in [0, {len(self.tasks)}), got {index!r}")
+        return int(index)
+
+    # ------------------------------------------------------------------ episodes
+    def reset(self, envs: np.ndarray, task_index: np.ndarray) -> None:
+        """Start new episodes in `envs` from the given tasks."""
+        positions = self.sim.positions()
+        positions[envs] = self.tasks.positions[task_index[envs]]
+        self.sim.reset(positions, envs=envs)
+        self.task_index[envs] = task_index[envs]
+        self.steps[envs] = 0
+        self.ended[envs] = False
+        self.end_reason[envs] = None
+        self.last_action[envs] = np.nan
+        self._observe()
+        self.coverage[envs] = self._coverage_now[envs]
+        self.initial_coverage[envs] = self.coverage[envs]
+
+    def act(self, actions: np.ndarray, envs: np.ndarray) -> dict:
+        """One pick-and-place in each of `envs` (checked actions); returns per-env results."""
+        previous = self.coverage.copy()
+        result = pick_and_place(self.sim, actions[:, :2], actions[:, 2:], self.pick_place, envs)
+        self.last_action[envs] = actions[envs]
+        self.steps[envs] += 1
+        self._observe()
+        coverage = np.where(envs, self._coverage_now, previous)
+        reward, improved, success = coverage_reward(previous, coverage, self.reward_variant)
+        x = self.sim.positions()
+        out_of_view = (np.abs(x[..., :2]) > self.workspace / 2).any(axis=(1, 2))
+        nothing_visible = ~self._images["mask"].any(axis=(1, 2))
+        terminated = envs & (success | out_of_view | nothing_visible)
+        truncated = envs & ~terminated & (self.steps >= self.max_steps)
+        reason = np.full(self.batch, None, dtype=object)
+        reason[truncated] = "max_steps"
+        reason[envs & nothing_visible] = "no_cloth_visible"
+        reason[envs & out_of_view] = "out_of_view"
+        reason[envs & success] = "success"
+        self.coverage = coverage
+        self.ended |= terminated | truncated
+        self.end_reason[envs] = reason[envs]
+        return {"reward": np.where(envs, reward, 0.0), "terminated": terminated,
+                "truncated": truncated, "improved": envs & improved, "gain": coverage - previous,
+                "grasped": result["grasped"] & envs, "frames": result["frames"],
+                "settled": result["settled"]}
+
+    def _observe(self) -> None:
+        self._images = self.renderer.render(self.sim.x)
+        np.minimum(self._images["depth"], CAMERA_HEIGHT, out=self._images["depth"])
+        self._coverage_now = self.renderer.coverage(self.sim.x, self.flat_area)
+
+    def observation(self, b: int) -> dict:
+        return {k: v[b] for k, v in self._images.items()}
+
+    def observations(self) -> dict:
+        return {k: v.copy() for k, v in self._images.items()}
+
+    def info(self, b: int, result: dict | None = None) -> dict:
+        stepped = result is not None
+        return {"coverage": float(self.coverage[b]),
+                "initial_coverage": float(self.initial_coverage[b]),
+                "delta_coverage": float(self.coverage[b] - self.initial_coverage[b]),
+                "coverage_gain": float(result["gain"][b]) if stepped else 0.0,
+                "improved": bool(result["improved"][b]) if stepped else False,
+                "grasped": bool(result["grasped"][b]) if stepped else False,
+                "frames": int(result["frames"][b]) if stepped else 0,
+                "step": int(self.steps[b]), "task_index": int(self.task_index[b]),
+                "end_reason": self.end_reason[b]}
+
+    # ------------------------------------------------------------------ pictures
+    def frames(self) -> np.ndarray:
+        """(B, S, S, 3) RGB frames at render_resolution with the last pick (dot) and place (arrow)."""
+        if self._frame_renderer is None:
+            self._frame_renderer = Renderer(self.garment.faces, self.garment.n_particles, self.batch,
+                                            self.render_resolution, self.workspace,
+                                            colour=self._colour, layer=self.garment.layer)
+        rgb = self._frame_renderer.render(self.sim.x)["rgb"].copy()
+        camera = self._frame_renderer.camera
+        for b in range(self.batch):
+            if np.isfinite(self.last_action[b]).all():
+                draw_action(rgb[b], camera, self.last_action[b])
+        return rgb
+
+
+def draw_action(image: np.ndarray, camera: Camera, action: np.ndarray) -> None:
+    """Draw a pick (dot) and place (arrow) in world coordinates onto an RGB image, in place."""
+    scale = image.shape[0] / 128
+    (r0, c0), (r1, c1) = (camera.world_to_pixel(action[0], action[1]),
+                          camera.world_to_pixel(action[2], action[3]))
+    pick = (int(round(float(c0))), int(round(float(r0))))
+    place = (int(round(float(c1))), int(round(float(r1))))
+    thickness = max(1, int(round(scale)))
+    cv2.arrowedLine(image, pick, place, (255, 255, 255), thickness, cv2.LINE_AA, tipLength=0.2)
+    cv2.circle(image, pick, max(2, int(round(2 * scale))), (40, 220, 255), -1, cv2.LINE_AA)
+
+
+class _PublicViews:
+    """What users and tests may read: the garment, the workspace, the camera, the tasks, the sim."""
+    _episodes: _Episodes
+
+    def _setup(self, batch: int, render_mode, category, tasks, resolution, max_steps, reward,
+               sim_config, lift_height, place_height, lift_speed, move_speed, max_settle_frames,
+               render_resolution, arch) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        pick_place = PickPlaceConfig(lift_height, place_height, lift_speed, move_speed,
+                                     max_settle_frames)
+        self._episodes = _Episodes(batch, category, tasks, resolution, max_steps, reward, sim_config,
+                                   pick_place, arch, render_resolution)
+        self.render_mode = render_mode
+        self._started = False
+
+    @property
+    def garment(self):
+        """The garment: `faces`, the flat `rest_positions`, `layer`, `category`."""
+        return self._episodes.garment
+
+    @property
+    def workspace(self) -> float:
+        """Side of the square workspace the camera sees, metres (centred at the origin)."""
+        return self._episodes.workspace
+
+    @property
+    def camera(self) -> Camera:
+        """The observation camera: `world_to_pixel`, `pixel_to_world`, `contains`."""
+        return self._episodes.camera
+
+    @property
+    def tasks(self) -> TaskSet:
+        return self._episodes.tasks
+
+    @property
+    def sim(self) -> ClothSim:
+        return self._episodes.sim
+
+
+class ClothUnfoldEnv(_PublicViews, gym.Env):
+    """Unfold one crumpled garment on a table by pick-and-place (see the module docstring).
+
+    Args:
+        category: garment category; picks the shipped test set when `tasks` is None.
+        tasks: a task file (see `taichi_cloth.tasks`) or a TaskSet; default
+            assets/tasks/<category>-test.npz.
+        resolution: side of the observation images, pixels.
+        max_steps: steps before the episode is truncated.
+        reward: "threshold" (default), "over" or "immediate" (see the module docstring).
+        sim_config: simulator settings; default those the tasks were made with.
+        lift_height, place_height, lift_speed, move_speed, max_settle_frames: the primitive's
+            heights (m), speeds (m/s) and settling cap (frames), see PickPlaceConfig.
+        render_mode: None or "rgb_array" (frames of `render_resolution` pixels with the action).
+        arch: Taichi backend, used only if the program has not called ti.init itself.
+    """
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, category: str | None = "shirt", tasks=None, resolution: int = 128,
+                 max_steps: int = 10, reward: str = "threshold", sim_config: SimConfig | None = None,
+                 lift_height: float = 0.25, place_height: float = 0.04, lift_speed: float = 0.5,
+                 move_speed: float = 0.3, max_settle_frames: int = 90,
+                 render_mode: str | None = None, render_resolution: int = 256, arch: str = "cpu"):
+        self._setup(1, render_mode, category, tasks, resolution, max_steps, reward, sim_config,
+                    lift_height, place_height, lift_speed, move_speed, max_settle_frames,
+                    render_resolution, arch)
+        self.observation_space = self._episodes.single_observation_space
+        self.action_space = self._episodes.single_action_space
+
+    def positions(self) -> np.ndarray:
+        """(N, 3) particle positions, metres."""
+        return self._episodes.sim.positions()[0]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        index = options.pop("task_index", None)
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; the only option is task_index")
+        if index is None:
+            index = int(self.np_random.integers(len(self._episodes.tasks)))
+        index = self._episodes.check_task_index(index)
+        self._episodes.reset(np.ones(1, dtype=bool), np.array([index]))
+        self._started = True
+        return self._episodes.observation(0), self._episodes.info(0)
+
+    def step(self, action):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        if self._episodes.ended[0]:
+            raise RuntimeError(f"the episode has ended ({self._episodes.end_reason[0]}); call reset()")
+        envs = np.ones(1, dtype=bool)
+        a = self._episodes.check_actions(np.asarray(action, dtype=np.float64)[None], envs)
+        result = self._episodes.act(a, envs)
+        return (self._episodes.observation(0), float(result["reward"][0]),
+                bool(result["terminated"][0]), bool(result["truncated"][0]),
+                self._episodes.info(0, result))
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._episodes.frames()[0]
+        return None
+
+
+class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
+    """`num_envs` ClothUnfold environments in one simulator; arguments as ClothUnfoldEnv.
+
+    Sub-environment b reset with seed s + b behaves exactly like ClothUnfoldEnv reset with that
+    seed. `reset(options={"task_index": [...]})` takes one task per environment.
+    """
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2,
+                "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 2, category: str | None = "shirt", tasks=None,
+                 resolution: int = 128, max_steps: int = 10, reward: str = "threshold",
+                 sim_config: SimConfig | None = None, lift_height: float = 0.25,
+                 place_height: float = 0.04, lift_speed: float = 0.5, move_speed: float = 0.3,
+                 max_settle_frames: int = 90, render_mode: str | None = None,
+                 render_resolution: int = 256, arch: str = "cpu"):
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self._setup(int(num_envs), render_mode, category, tasks, resolution, max_steps, reward,
+                    sim_config, lift_height, place_height, lift_speed, move_speed,
+                    max_settle_frames, render_resolution, arch)
+        self.num_envs = int(num_envs)
+        self.single_observation_space = self._episodes.single_observation_space
+        self.single_action_space = self._episodes.single_action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
+        self._needs_reset = np.ones(self.num_envs, dtype=bool)
+
+    def positions(self) -> np.ndarray:
+        """(B, N, 3) particle positions, metres."""
+        return self._episodes.sim.positions()
+
+    def reset(self, *, seed: int | list | None = None, options: dict | None = None):
+        B = self.num_envs
+        options = dict(options or {})
+        index = options.pop("task_index", None)
+        mask = np.asarray(options.pop("reset_mask", np.ones(B, dtype=bool)))
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; use task_index or reset_mask")
+        if mask.dtype != bool or mask.shape != (B,):
+            raise ValueError(f"reset_mask must be a bool array of shape ({B},), got {mask.dtype} {mask.shape}")
+        if index is not None:
+            if np.ndim(index) not in (0, 1) or np.size(index) not in (1, B):
+                raise ValueError(f"task_index must be an integer or {B} integers, got {index!r}")
+            tasks = np.array([self._episodes.check_task_index(i)
+                              for i in np.broadcast_to(np.asarray(index), (B,))])
+        if seed is not None:
+            seeds = [seed + b for b in range(B)] if isinstance(seed, (int, np.integer)) else list(seed)
+            if len(seeds) != B:
+                raise ValueError(f"seed must be an int or a list of {B} seeds, got {seed!r}")
+            self._rngs = [gym.utils.seeding.np_random(s)[0] for s in seeds]
+        if index is None:
+            tasks = self._draw_tasks(mask)
+        self._episodes.reset(mask, tasks)
+        self._needs_reset[mask] = False
+        self._started = True
+        return self._episodes.observations(), self._infos(None, mask)
+
+    def _draw_tasks(self, envs: np.ndarray) -> np.ndarray:
+        n = len(self._episodes.tasks)
+        return np.array([int(self._rngs[b].integers(n)) if envs[b] else 0 for b in range(self.num_envs)])
+
+    def step(self, actions):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        resetting = self._needs_reset.copy()
+        acting = ~resetting
+        a = self._episodes.check_actions(actions, acting)
+        if resetting.any():
+            self._episodes.reset(resetting, self._draw_tasks(resetting))
+        result = self._episodes.act(np.where(acting[:, None], a, 0.0), acting)
+        self._needs_reset = result["terminated"] | result["truncated"]
+        self._needs_reset[resetting] = False
+        return (self._episodes.observations(), result["reward"], result["terminated"],
+                result["truncated"], self._infos(result, np.ones(self.num_envs, dtype=bool), resetting))
+
+    def _infos(self, result: dict | None, present: np.ndarray, resetting: np.ndarray | None = None) -> dict:
+        """Gymnasium's vector info layout: one array per key plus a `_key` mask of where it is set."""
+        rows = [self._episodes.info(b, None if result is None or (resetting is not None and resetting[b])
+                                    else result) for b in range(self.num_envs)]
+        infos = {}
+        for key in rows[0]:
+            values = [r[key] for r in rows]
+            dtype = object if key == "end_reason" else np.asarray(values).dtype
+            infos[key] = np.array(values, dtype=dtype)
+            infos["_" + key] = present.copy()
+        return infos
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return tuple(self._episodes.frames())
+        return None
+
+
+class EpisodeRecorder:
+    """Collects frames and writes them as an MP4 or GIF with OpenCV.
+
+        recorder = EpisodeRecorder(env)          # env made with render_mode="rgb_array"
+        obs, info = env.reset(seed=0); recorder.capture()
+        ... env.step(action); recorder.capture()
+        recorder.save("episode.mp4")             # or .gif
+    """
+
+    def __init__(self, env, fps: float = 2.0):
+        if getattr(env, "render_mode", None) != "rgb_array":
+            raise ValueError("EpisodeRecorder needs an environment made with render_mode='rgb_array'")
+        self.env, self.fps, self.frames = env, float(fps), []
+
+    def capture(self) -> None:
+        self.frames.append(np.asarray(self.env.render()))
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        if not self.frames:
+            raise ValueError("no frames captured: call capture() after reset() and after each step()")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in self.frames]
+        suffix = path.suffix.lower()
+        if suffix == ".mp4":
+            h, w = bgr[0].shape[:2]
+            writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            if not writer.isOpened():
+                raise RuntimeError(f"OpenCV could not open an MP4 writer for {path}")
+            for f in bgr:
+                writer.write(f)
+            writer.release()
+        elif suffix == ".gif":
+            duration = int(math.ceil(1000 / self.fps))
+            animation = cv2.Animation()
+            animation.frames = bgr
+            animation.durations = [duration] * len(bgr)
+            if not cv2.imwriteanimation(str(path), animation):
+                raise RuntimeError(f"OpenCV could not write the GIF {path}")
+        else:
+            raise ValueError(f"unsupported video format {suffix!r}: use .mp4 or .gif")
+        return path
+
+
+def record_episode(env, policy, path: str | Path, seed: int | None = None, options: dict | None = None,
+                   fps: float = 2.0) -> dict:
+    """Run one episode of `policy(obs, info) -> action` and save it to `path` (.mp4 or .gif);
+    returns the last info."""
+    recorder = EpisodeRecorder(env, fps)
+    obs, info = env.reset(seed=seed, options=options)
+    recorder.capture()
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy(obs, info))
+        recorder.capture()
+        done = terminated or truncated
+    recorder.save(path)
+    return info

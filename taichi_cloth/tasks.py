@@ -1,0 +1,337 @@
+"""Task datasets: crumpled starting states of one garment, made the way the reference makes them.
+
+    python -m taichi_cloth.tasks --category shirt --split test --n 200 --seed 0 --out shirt-test.npz
+    python -m taichi_cloth.tasks --category shirt --split train --n 500 --easy-fraction 0.25 \\
+        --seed 0 --out assets/tasks/shirt-train.npz
+
+Hard task: turn the flat garment to a random yaw, pinch one random particle, lift it 1.0-1.6 m, hang
+until still, let go, let the pile settle, then slide it to a random place (+-0.3 m). Easy task: drag
+one random particle up to 0.5 m sideways and 0.5 m up, let go, settle, slide. A task whose cloth
+stays above 0.4 m, does not fit the view or starts above 90% coverage is discarded and another
+one drawn.
+
+A task file is a compressed .npz of plain arrays (it is read with `allow_pickle=False`, so opening
+one never runs code): the initial positions, the garment mesh, and a JSON metadata string (category,
+split, seeds, generator version, mesh hash, the simulator settings, initial coverage per task).
+Train and test files use different garment instances: by default the garment's proportion seed is
+0 for train and 1 for test.
+"""
+import argparse
+import json
+import os
+import time
+import zipfile
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from .garments import CATEGORIES, Garment, make_garment
+from .primitive import segment
+from .render import WORKSPACE, Renderer, flat_area
+from .sim import ClothSim, SimConfig, init_taichi
+
+FORMAT = "taichi-cloth-tasks"
+GENERATOR_VERSION = 1           # bump when the recipe below changes what a seed produces
+TASK_SPACING = 0.02             # m; shipped task sets use this coarser garment (CPU friendly)
+GARMENT_SEED = {"train": 0, "test": 1}  # proportion seeds: train and test are different garments
+KIND_HARD, KIND_EASY = 0, 1
+POSITION_UNIT = 2.5e-5          # m; positions are stored as int16 multiples of this (+-0.82 m)
+
+# the recipe (reference values)
+HARD_LIFT = (1.0, 1.6)          # m, height the pinched particle is lifted to
+EASY_DRAG = 0.5                 # m, largest sideways and largest upward drag of an easy task
+TRANSLATION = 0.3               # m, largest random slide of the settled pile along x and y
+LIFT_SPEED = 1.0                # m/s, gripper speed while lifting or dragging
+MAX_HEIGHT = 0.4                # m, a settled task with a particle above this is discarded
+MAX_COVERAGE = 0.9              # a task starting this flat or flatter is discarded (nothing to do)
+VIEW_MARGIN = 0.02              # m, the settled pile keeps this far from the edge of the view
+HANG_FRAMES = (30, 300)         # frames hanging before release: at least, at most
+SETTLE_FRAMES = (10, 300)       # frames settling after release: at least, at most
+
+ARRAYS = ("positions", "kind", "initial_coverage", "rest_positions", "faces", "layer", "meta")
+DEFAULT_DIR = Path(__file__).resolve().parent.parent / "assets" / "tasks"
+
+
+def generate_command(category: str = "shirt", split: str = "test", out: str = "FILE.npz") -> str:
+    return (f"python -m taichi_cloth.tasks --category {category} --split {split} --n 200 "
+            f"--seed 0 --out {out}")
+
+
+def default_task_file(category: str) -> Path:
+    """The shipped hard test set of a category, assets/tasks/<category>-test.npz."""
+    return DEFAULT_DIR / f"{category}-test.npz"
+
+
+@dataclass(frozen=True, eq=False)
+class TaskSet:
+    """Initial states of one garment: positions (T, N, 3) float32 m, kind (T,) 0 hard / 1 easy,
+    initial_coverage (T,), the garment, and the file's metadata."""
+    positions: np.ndarray
+    kind: np.ndarray
+    initial_coverage: np.ndarray
+    garment: Garment
+    meta: dict
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    @property
+    def sim_config(self) -> SimConfig:
+        """The simulator settings the tasks were settled with."""
+        names = {f.name for f in fields(SimConfig)}
+        return SimConfig(**{k: v for k, v in self.meta["sim_config"].items() if k in names})
+
+    def save(self, path: str | Path) -> None:
+        """Write atomically (a temporary file renamed into place): a crash never leaves half a file."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = dict(self.meta, mesh_digest=self.garment.digest(), n_tasks=len(self),
+                    position_unit=POSITION_UNIT)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez_compressed(
+                f, positions=to_units(self.positions), kind=self.kind.astype(np.int8),
+                initial_coverage=self.initial_coverage.astype(np.float32),
+                rest_positions=self.garment.rest_positions, faces=self.garment.faces,
+                layer=self.garment.layer, meta=np.array(json.dumps(meta, sort_keys=True)))
+        os.replace(tmp, path)
+
+
+def load_tasks(path: str | Path, category: str | None = None, garment: Garment | None = None) -> TaskSet:
+    """Read and check a task file; every problem is a clear error saying what to do.
+
+    `category`, if given, must be the file's garment category; `garment`, if given, must be the
+    file's garment mesh, bit for bit.
+    """
+    path = Path(path)
+    regenerate = f"regenerate it with: {generate_command(category or 'shirt', 'test', str(path))}"
+    if not path.is_file():
+        raise FileNotFoundError(f"task file {path} not found; {regenerate}")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"task file {path} is corrupt or not an .npz task file (no zip archive); "
+                         f"{regenerate}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ARRAYS if k not in data.files]
+            if missing:
+                raise ValueError(f"task file {path} lacks the arrays {missing}: it is not a "
+                                 f"taichi-cloth task file or it is truncated; {regenerate}")
+            arrays = {k: data[k] for k in ARRAYS}
+            meta = json.loads(str(arrays["meta"]))
+    except (zipfile.BadZipFile, OSError, EOFError, json.JSONDecodeError) as e:
+        raise ValueError(f"task file {path} is corrupt or not an .npz task file ({e}); {regenerate}") from e
+    except ValueError as e:
+        if "lacks the arrays" in str(e):
+            raise
+        raise ValueError(f"task file {path} could not be read without pickle ({e}); task files "
+                         f"hold plain arrays only; {regenerate}") from e
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a taichi-cloth task file (format {meta.get('format')!r})")
+    if meta.get("generator_version") != GENERATOR_VERSION:
+        raise ValueError(f"task file {path} was made by task generator version "
+                         f"{meta.get('generator_version')}, this code reads version "
+                         f"{GENERATOR_VERSION}; {regenerate}")
+    try:
+        stored = Garment(meta["category"], arrays["rest_positions"], arrays["faces"], arrays["layer"],
+                         meta["spacing"], meta.get("garment_params", {}), meta["garment_seed"])
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"task file {path} holds a broken garment mesh ({e}); {regenerate}") from e
+    if stored.digest() != meta.get("mesh_digest"):
+        raise ValueError(f"task file {path}: the garment mesh does not match its recorded hash "
+                         f"(the file is corrupt or was edited); {regenerate}")
+    units = arrays["positions"]
+    T = len(units)
+    if units.dtype != np.int16 or units.shape != (T, stored.n_particles, 3) or T == 0:
+        raise ValueError(f"task file {path}: positions must be int16 (T, {stored.n_particles}, 3) "
+                         f"with T >= 1, got {units.dtype} {units.shape}; {regenerate}")
+    if meta.get("position_unit") != POSITION_UNIT:
+        raise ValueError(f"task file {path}: position unit {meta.get('position_unit')} m, expected "
+                         f"{POSITION_UNIT} m; {regenerate}")
+    positions = from_units(units)
+    if arrays["kind"].shape != (T,) or arrays["initial_coverage"].shape != (T,):
+        raise ValueError(f"task file {path}: kind and initial_coverage must have shape ({T},); {regenerate}")
+    if category is not None and category != stored.category:
+        raise ValueError(f"task file {path} holds {stored.category} tasks, but category "
+                         f"{category!r} was asked for; pass the {category} task file "
+                         f"(e.g. {default_task_file(category)})")
+    if garment is not None and stored.digest() != garment.digest():
+        raise ValueError(f"task file {path} is for another garment: {_describe(stored)}, not "
+                         f"{_describe(garment)}; make tasks for this garment with "
+                         f"taichi_cloth.tasks.generate_tasks")
+    return TaskSet(positions, arrays["kind"], arrays["initial_coverage"], stored, meta)
+
+
+def _describe(g: Garment) -> str:
+    return (f"{g.category} (proportion seed {g.seed}, spacing {g.spacing} m, {g.n_particles} "
+            f"particles, mesh hash {g.digest()[:12]})")
+
+
+def to_units(x: np.ndarray) -> np.ndarray:
+    """Positions (m) to the int16 multiples of POSITION_UNIT a task file stores."""
+    x = np.asarray(x, dtype=np.float64)
+    if np.abs(x).max() > 32767 * POSITION_UNIT:
+        raise ValueError(f"positions beyond +-{32767 * POSITION_UNIT:.3f} m cannot be stored")
+    return np.round(x / POSITION_UNIT).astype(np.int16)
+
+
+def from_units(units: np.ndarray) -> np.ndarray:
+    return units.astype(np.float32) * np.float32(POSITION_UNIT)
+
+
+# ------------------------------------------------------------------------------ generation
+
+def _yawed(rest: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = rest.copy()
+    out[:, :2] = rest[:, :2] @ np.array([[c, s], [-s, c]], dtype=np.float32)
+    return out
+
+
+def _draw_attempt(garment: Garment, seed: int, attempt: int, easy_fraction: float,
+                  frame_dt: float) -> dict:
+    """Everything random about one attempt, from its own generator: a task does not depend on
+    which other tasks were simulated beside it."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, attempt]))
+    easy = bool(rng.random() < easy_fraction)
+    start = _yawed(garment.rest_positions, rng.uniform(0, 2 * np.pi))
+    pinch = start[rng.integers(garment.n_particles)].astype(np.float64)
+    if easy:
+        angle = rng.uniform(0, 2 * np.pi)
+        sideways, up = rng.uniform(0, EASY_DRAG, size=2)
+        end = pinch + [sideways * np.cos(angle), sideways * np.sin(angle), up]
+    else:
+        end = np.array([pinch[0], pinch[1], rng.uniform(*HARD_LIFT)])
+    return {"kind": KIND_EASY if easy else KIND_HARD, "start": start, "pinch": pinch,
+            "path": segment(pinch, end, LIFT_SPEED, frame_dt), "hang": not easy,
+            "slide": rng.uniform(-TRANSLATION, TRANSLATION, size=2)}
+
+
+def _lift_and_drop(sim: ClothSim, attempts: list[dict]) -> None:
+    """Carry each cloth along its path, hang (hard tasks) until still, release, settle; each cloth
+    stops stepping when its own schedule ends."""
+    B = sim.batch
+    sim.reset(np.stack([a["start"] for a in attempts]))
+    sim.grasp(0, np.stack([a["pinch"][:2] for a in attempts]))
+    phase = np.zeros(B, dtype=np.int64)  # 0 carry, 1 hang, 2 settle, 3 done
+    frame = np.zeros(B, dtype=np.int64)  # frames in the current phase
+    targets = sim.gripper_positions()[:, 0].copy()
+    while (phase < 3).any():
+        for b in np.flatnonzero(phase == 0):
+            targets[b] = attempts[b]["path"][frame[b]]
+        sim.move_gripper(0, targets)
+        sim.step(active=phase < 3)
+        frame += phase < 3
+        still = sim.settled()
+        carried = (phase == 0) & (frame == [len(a["path"]) for a in attempts])
+        hung = (phase == 1) & (((frame >= HANG_FRAMES[0]) & still) | (frame >= HANG_FRAMES[1]))
+        skip_hang = carried & ~np.array([a["hang"] for a in attempts])
+        release = hung | skip_hang
+        settled = (phase == 2) & (((frame >= SETTLE_FRAMES[0]) & still) | (frame >= SETTLE_FRAMES[1]))
+        phase[carried], frame[carried] = 1, 0
+        if release.any():
+            sim.release(0, release)
+            phase[release], frame[release] = 2, 0
+        phase[settled] = 3
+
+
+def _slide_into_view(x: np.ndarray, slide: np.ndarray, workspace: float) -> np.ndarray | None:
+    """Centre the settled pile, slide it by `slide` (shortened to keep it in view); None if the
+    pile is too tall or too wide for the view."""
+    if x[:, 2].max() > MAX_HEIGHT:
+        return None
+    lo, hi = x[:, :2].min(axis=0), x[:, :2].max(axis=0)
+    room = workspace / 2 - VIEW_MARGIN - (hi - lo) / 2
+    if (room < 0).any():
+        return None
+    out = x.copy()
+    out[:, :2] += np.clip(slide, -room, room) - (lo + hi) / 2
+    return out
+
+
+def generate_tasks(garment: Garment, n: int, seed: int = 0, easy_fraction: float = 0.0,
+                   config: SimConfig = SimConfig(), batch: int = 2, split: str = "test",
+                   workspace: float = WORKSPACE, progress: bool = False) -> TaskSet:
+    """`n` tasks of `garment`, simulated `batch` at a time. The same seed gives the same tasks
+    whatever the batch size (on the CPU, bit for bit)."""
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not 0.0 <= easy_fraction <= 1.0:
+        raise ValueError(f"easy_fraction must lie in [0, 1], got {easy_fraction}")
+    sim = ClothSim(garment, batch, config)
+    renderer = Renderer(garment.faces, garment.n_particles, batch, resolution=8, workspace=workspace)
+    area = flat_area(garment.rest_positions, garment.faces, workspace)
+    positions, kinds, coverage = [], [], []
+    attempt, discarded, t0 = 0, 0, time.perf_counter()
+    while len(positions) < n:
+        attempts = [_draw_attempt(garment, seed, attempt + b, easy_fraction, config.frame_dt)
+                    for b in range(batch)]
+        attempt += batch
+        _lift_and_drop(sim, attempts)
+        settled = sim.positions()
+        slid = [_slide_into_view(settled[b], a["slide"], workspace) for b, a in enumerate(attempts)]
+        # on the storage grid already, so the saved task is exactly the one measured here
+        x = from_units(to_units(np.stack([settled[b] if s is None else s for b, s in enumerate(slid)])))
+        cov = renderer.coverage(x, area)
+        good = [b for b in range(batch) if slid[b] is not None and cov[b] <= MAX_COVERAGE]
+        discarded += batch - len(good)
+        for b in good[: n - len(positions)]:
+            positions.append(x[b])
+            kinds.append(attempts[b]["kind"])
+            coverage.append(cov[b])
+        if progress:
+            rate = len(positions) / (time.perf_counter() - t0)
+            print(f"\r{len(positions)}/{n} tasks, {discarded} discarded, {rate:.2f} tasks/s",
+                  end="", flush=True)
+    if progress:
+        print()
+    meta = {"format": FORMAT, "generator_version": GENERATOR_VERSION, "category": garment.category,
+            "split": split, "seed": seed, "garment_seed": garment.seed,
+            "garment_params": garment.params, "spacing": garment.spacing,
+            "easy_fraction": easy_fraction, "workspace": workspace, "attempts": attempt,
+            "discarded": discarded, "sim_config": asdict(config)}
+    return TaskSet(np.stack(positions).astype(np.float32), np.array(kinds, np.int8),
+                   np.array(coverage, np.float32), garment, meta)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--category", default="shirt", choices=CATEGORIES, help="garment category")
+    parser.add_argument("--split", default="test", choices=sorted(GARMENT_SEED),
+                        help="train or test: picks the garment instance (see --garment-seed)")
+    parser.add_argument("--n", type=int, default=200, help="number of tasks")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the task draws")
+    parser.add_argument("--easy-fraction", type=float, default=0.0,
+                        help="share of easy (drag) tasks; the reference trains on 0.25")
+    parser.add_argument("--garment-seed", type=int, default=None,
+                        help="proportion seed of the garment (default: 0 for train, 1 for test)")
+    parser.add_argument("--spacing", type=float, default=TASK_SPACING,
+                        help=f"particle spacing of the garment, m (default {TASK_SPACING}; "
+                             "0.015 is the library default, finer for a GPU)")
+    parser.add_argument("--batch", type=int, default=os.cpu_count() or 1,
+                        help="cloths simulated together (default: one per CPU core)")
+    parser.add_argument("--arch", default="cpu", help="cpu, cuda, gpu or auto")
+    parser.add_argument("--out", required=True, help="output .npz path")
+    args = parser.parse_args(argv)
+    init_taichi(args.arch, offline_cache=True)
+    garment_seed = GARMENT_SEED[args.split] if args.garment_seed is None else args.garment_seed
+    garment = make_garment(args.category, seed=garment_seed, spacing=args.spacing)
+    start = time.perf_counter()
+    tasks = generate_tasks(garment, args.n, args.seed, args.easy_fraction, batch=args.batch,
+                           split=args.split, progress=True)
+    tasks.save(args.out)
+    c = tasks.initial_coverage
+    print(json.dumps({"out": args.out, "category": args.category, "split": args.split,
+                      "tasks": len(tasks), "easy": int(tasks.kind.sum()),
+                      "discarded": tasks.meta["discarded"], "particles": garment.n_particles,
+                      "initial_coverage_mean": round(float(c.mean()), 4),
+                      "initial_coverage_std": round(float(c.std()), 4),
+                      "initial_coverage_min": round(float(c.min()), 4),
+                      "initial_coverage_max": round(float(c.max()), 4),
+                      "wall_s": round(time.perf_counter() - start, 1),
+                      "bytes": Path(args.out).stat().st_size}))
+
+
+if __name__ == "__main__":
+    main()

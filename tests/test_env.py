@@ -1,0 +1,226 @@
+"""The ClothUnfold-v0 Gymnasium environment and its vector form, on a coarse towel."""
+import cv2
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import taichi_cloth  # noqa: F401  (registers ClothUnfold-v0)
+from taichi_cloth.env import (ClothUnfoldEnv, ClothUnfoldVectorEnv, EpisodeRecorder, coverage_reward,
+                              record_episode)
+from taichi_cloth.garments import make_garment
+from taichi_cloth.tasks import generate_tasks
+
+RES = 32
+INFO_KEYS = {"coverage", "initial_coverage", "delta_coverage", "coverage_gain", "improved", "grasped",
+             "frames", "step", "task_index", "end_reason"}
+
+
+@pytest.fixture(scope="module")
+def tasks():
+    return generate_tasks(make_garment("towel", seed=0, spacing=0.04), n=4, seed=1, batch=2)
+
+
+@pytest.fixture(scope="module")
+def env(tasks):
+    return ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES, render_mode="rgb_array",
+                          render_resolution=64)
+
+
+def pick_on_cloth(env, seed: int, reach: float = 0.15) -> np.ndarray:
+    return pick_on(env.unwrapped.positions(), seed, reach)
+
+
+def pick_on(x: np.ndarray, seed: int, reach: float = 0.15) -> np.ndarray:
+    """A pick on a high particle (one that gets grasped) and a place `reach` away, kept near the centre."""
+    rng = np.random.default_rng(seed)
+    p = x[np.argmax(x[:, 2] + rng.uniform(0, 0.01, len(x))), :2]
+    angle = rng.uniform(0, 2 * np.pi)
+    place = np.clip(p + reach * np.array([np.cos(angle), np.sin(angle)]), -0.3, 0.3)
+    return np.concatenate([p, place]).astype(np.float32)
+
+
+def test_reward_rules_exact():
+    prev = np.array([0.5, 0.85, 0.93, 0.97, 0.6, 0.6])
+    cov = np.array([0.6, 0.92, 0.96, 0.96, 0.6, 0.55])
+    reward, improved, success = coverage_reward(prev, cov, "threshold")
+    np.testing.assert_allclose(reward, [20 * 0.1, 5, 5, -1, -1, -1])
+    assert improved.tolist() == [True, True, True, False, False, False]
+    assert success.tolist() == [False, False, True, False, False, False]
+    assert coverage_reward(prev, cov, "immediate")[2].tolist() == [False, False, True, True, False, False]
+    assert not coverage_reward(prev, cov, "over")[2].any()
+    with pytest.raises(ValueError, match="reward must be one of"):
+        coverage_reward(prev, cov, "greedy")
+
+
+def test_check_env_passes(env):
+    check_env(env, skip_render_check=False)
+
+
+def test_spaces_and_info(env):
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert obs["rgb"].shape == (RES, RES, 3) and obs["depth"].dtype == np.float32
+    assert set(np.unique(obs["mask"])) <= {0, 1} and obs["mask"].any()
+    assert (obs["depth"][obs["mask"] == 0] == 0).all() and (obs["depth"] >= 0).all()
+    assert INFO_KEYS <= set(info) and info["step"] == 0 and info["end_reason"] is None
+    assert info["coverage"] == info["initial_coverage"] == pytest.approx(
+        float(env.tasks.initial_coverage[info["task_index"]]), rel=1e-6)
+    obs, reward, terminated, truncated, info = env.step(pick_on_cloth(env, 0))
+    assert INFO_KEYS <= set(info) and info["step"] == 1 and info["grasped"] and info["frames"] > 0
+    assert info["delta_coverage"] == pytest.approx(info["coverage"] - info["initial_coverage"])
+    gain_reward = 5.0 if info["coverage"] > 0.9 else 20 * info["coverage_gain"]
+    assert reward == pytest.approx(gain_reward if info["improved"] else -1.0)
+    assert env.unwrapped.workspace == pytest.approx(1.44)
+    row, col = env.unwrapped.camera.world_to_pixel(0.0, 0.0)
+    assert env.unwrapped.camera.pixel_to_world(row, col) == pytest.approx((0.0, 0.0))
+    g = env.unwrapped.garment
+    assert g.faces.shape[1] == 3 and g.rest_positions.shape == env.unwrapped.positions().shape
+
+
+def test_reset_restores_the_task_exactly(env, tasks):
+    env.reset(options={"task_index": 2})
+    np.testing.assert_array_equal(env.unwrapped.positions(), tasks.positions[2])
+    first, _ = env.reset(options={"task_index": 2})
+    env.step(pick_on_cloth(env, 1))
+    again, info = env.reset(options={"task_index": 2})
+    np.testing.assert_array_equal(env.unwrapped.positions(), tasks.positions[2])
+    for key in first:
+        np.testing.assert_array_equal(first[key], again[key])
+    assert info["task_index"] == 2 and info["step"] == 0
+
+
+def run_episode(env, seed, n_steps):
+    obs, info = env.reset(seed=seed)
+    trace = [info["task_index"]]
+    for t in range(n_steps):
+        obs, reward, terminated, truncated, info = env.step(pick_on_cloth(env, t))
+        trace.append((reward, info["coverage"], obs["rgb"].tobytes()))
+        if terminated or truncated:
+            break
+    return trace, env.unwrapped.positions()
+
+
+def test_same_seed_same_episode(env):
+    a, xa = run_episode(env, seed=7, n_steps=2)
+    b, xb = run_episode(env, seed=7, n_steps=2)
+    assert a == b
+    np.testing.assert_array_equal(xa, xb)
+    seeds_pick_tasks = {env.reset(seed=s)[1]["task_index"] for s in range(12)}
+    assert len(seeds_pick_tasks) > 1
+
+
+def test_bad_actions_raise_and_leave_state_untouched(env):
+    env.reset(options={"task_index": 0})
+    env.step(pick_on_cloth(env, 3))
+    before = env.unwrapped.positions().copy()
+    steps = env.unwrapped._episodes.steps.copy()
+    for bad, match in [(np.zeros(3), "shape"), (np.zeros((2, 4)), "shape"),
+                       (np.array([0.0, np.nan, 0.1, 0.1]), "NaN"),
+                       (np.array([0.0, 0.0, 0.9, 0.0]), r"workspace.*\[-0.72, 0.72\]"),
+                       (np.array([-1.0, 0.0, 0.0, 0.0]), "workspace")]:
+        with pytest.raises(ValueError, match=match):
+            env.step(bad)
+    np.testing.assert_array_equal(env.unwrapped.positions(), before)
+    np.testing.assert_array_equal(env.unwrapped._episodes.steps, steps)
+    with pytest.raises(ValueError, match=r"task_index must be an integer in \[0, 4\)"):
+        env.reset(options={"task_index": 4})
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(options={"task": 1})
+
+
+def test_bad_construction(tasks, tmp_path):
+    with pytest.raises(ValueError, match="unknown category 'hat'"):
+        ClothUnfoldEnv(category="hat", tasks=tasks)
+    with pytest.raises(ValueError, match="towel tasks.*'shirt'"):
+        ClothUnfoldEnv(category="shirt", tasks=tasks)
+    with pytest.raises(ValueError, match="reward must be one of"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, reward="sparse")
+    with pytest.raises(FileNotFoundError, match="python -m taichi_cloth.tasks"):
+        ClothUnfoldEnv(category="towel", tasks=tmp_path / "none.npz")
+    with pytest.raises(RuntimeError, match="reset"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES).step(np.zeros(4))
+
+
+def test_pick_on_empty_table_is_a_valid_step(env):
+    env.reset(options={"task_index": 1})
+    before = env.unwrapped.positions().copy()
+    obs, reward, terminated, truncated, info = env.step(np.array([0.7, -0.7, 0.6, -0.6], np.float32))
+    assert not info["grasped"] and info["frames"] == 0 and info["coverage_gain"] == 0.0
+    assert reward == -1.0 and not terminated and not truncated
+    np.testing.assert_array_equal(env.unwrapped.positions(), before)
+
+
+def test_episode_ends_with_a_reason(tasks):
+    short = ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES, max_steps=2)
+    short.reset(options={"task_index": 0})
+    empty = np.array([0.7, 0.7, 0.6, 0.6], np.float32)
+    assert short.step(empty)[4]["end_reason"] is None
+    _, _, terminated, truncated, info = short.step(empty)
+    assert truncated and not terminated and info["end_reason"] == "max_steps"
+    with pytest.raises(RuntimeError, match="ended"):
+        short.step(empty)
+    # drag the cloth over the edge of the view
+    short.reset(options={"task_index": 0})
+    x = short.positions()
+    pick = x[np.argmax(x[:, 2]), :2]
+    _, _, terminated, truncated, info = short.step(np.array([*pick, 0.72, pick[1]], np.float32))
+    assert info["grasped"] and terminated and info["end_reason"] == "out_of_view"
+
+
+def test_vector_env_matches_single_envs(tasks):
+    kwargs = dict(category="towel", tasks=tasks, resolution=RES, max_steps=2, reward="over")
+    envs = ClothUnfoldVectorEnv(num_envs=2, **kwargs)
+    obs, infos = envs.reset(seed=10)
+    assert envs.observation_space.contains(obs) and obs["rgb"].shape == (2, RES, RES, 3)
+    env = ClothUnfoldEnv(**kwargs)
+    singles = [run_episode(env, seed=10 + b, n_steps=2)[0] for b in range(2)]
+    assert infos["task_index"].tolist() == [s[0] for s in singles]
+    for t in range(2):
+        actions = np.stack([pick_on(envs.positions()[b], t) for b in range(2)])
+        obs, reward, terminated, truncated, infos = envs.step(actions)
+        for b in range(2):
+            assert (reward[b], infos["coverage"][b], obs["rgb"][b].tobytes()) == singles[b][t + 1]
+    assert truncated.all() and list(infos["end_reason"]) == ["max_steps", "max_steps"]
+    # next step: NEXT_STEP autoreset, the action is ignored and the episode starts over
+    obs, reward, terminated, truncated, infos = envs.step(np.full((2, 4), 5.0))
+    assert (reward == 0).all() and (infos["step"] == 0).all() and not (terminated | truncated).any()
+    with pytest.raises(ValueError, match="environment 1.*workspace"):
+        envs.step(np.array([[0.0, 0.0, 0.1, 0.1], [0.0, 0.0, 2.0, 0.0]]))
+
+
+def test_make_and_make_vec(tasks, tmp_path):
+    path = tmp_path / "towel.npz"
+    tasks.save(path)
+    env = gym.make("ClothUnfold-v0", category="towel", tasks=str(path), resolution=RES)
+    obs, info = env.reset(seed=0)
+    assert obs["rgb"].shape == (RES, RES, 3)
+    envs = gym.make_vec("ClothUnfold-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                        category="towel", tasks=str(path), resolution=RES)
+    obs, infos = envs.reset(seed=0)
+    assert obs["mask"].shape == (2, RES, RES) and envs.num_envs == 2
+
+
+def test_render_and_record(env, tmp_path):
+    obs, info = env.reset(options={"task_index": 0})
+    plain = env.render()
+    action = pick_on_cloth(env, 2)
+    env.step(action)
+    frame = env.render()
+    assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8 and plain.shape == frame.shape
+    row, col = env.unwrapped._episodes._frame_renderer.camera.world_to_pixel(action[0], action[1])
+    assert frame[int(round(float(row))), int(round(float(col)))].tolist() == [40, 220, 255]  # the dot
+    for suffix in (".mp4", ".gif"):
+        path = tmp_path / f"episode{suffix}"
+        info = record_episode(env, lambda o, i: np.array([0.7, 0.7, 0.6, 0.6], np.float32), path,
+                              options={"task_index": 0})
+        assert info["end_reason"] == "max_steps"
+        capture = cv2.VideoCapture(str(path))
+        frames = 0
+        while capture.read()[0]:
+            frames += 1
+        assert frames == 11, suffix  # the reset frame and ten steps
+    with pytest.raises(ValueError, match="mp4 or .gif"):
+        recorder = EpisodeRecorder(env)
+        recorder.capture()
+        recorder.save(tmp_path / "x.avi")

@@ -1,0 +1,144 @@
+"""Task datasets: the recipe's invariants, determinism, the file format and its error messages."""
+import json
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+
+from taichi_cloth.garments import make_garment
+from taichi_cloth.render import WORKSPACE, Renderer, flat_area
+from taichi_cloth.tasks import (GARMENT_SEED, KIND_EASY, KIND_HARD, MAX_COVERAGE, MAX_HEIGHT, VIEW_MARGIN, TaskSet,
+                                from_units, generate_tasks, load_tasks, to_units)
+
+SPACING = 0.04  # a coarse towel keeps generation to a second or two
+
+
+@pytest.fixture(scope="module")
+def garment():
+    return make_garment("towel", seed=0, spacing=SPACING)
+
+
+@pytest.fixture(scope="module")
+def tasks(garment):
+    return generate_tasks(garment, n=3, seed=5, easy_fraction=0.5, batch=2)
+
+
+def test_tasks_are_settled_piles_in_view(garment, tasks):
+    assert len(tasks) == 3 and tasks.positions.shape == (3, garment.n_particles, 3)
+    assert tasks.positions[..., 2].max() <= MAX_HEIGHT
+    assert np.abs(tasks.positions[..., :2]).max() <= WORKSPACE / 2 - VIEW_MARGIN + 1e-6
+    # crumpled: clearly below the flat coverage, and the stored coverage is the measured one
+    area = flat_area(garment.rest_positions, garment.faces)
+    measured = Renderer(garment.faces, garment.n_particles, 3, resolution=8).coverage(tasks.positions, area)
+    np.testing.assert_allclose(tasks.initial_coverage, measured, rtol=1e-6)
+    assert (tasks.initial_coverage <= MAX_COVERAGE).all() and (tasks.initial_coverage > 0.05).all()
+    assert set(tasks.kind.tolist()) <= {KIND_HARD, KIND_EASY}
+
+
+def test_same_seed_same_tasks_whatever_the_batch(garment, tasks):
+    alone = generate_tasks(garment, n=3, seed=5, easy_fraction=0.5, batch=1)
+    np.testing.assert_array_equal(alone.positions, tasks.positions)
+    np.testing.assert_array_equal(alone.kind, tasks.kind)
+    other = generate_tasks(garment, n=1, seed=6, batch=1)
+    assert not np.array_equal(other.positions[0], tasks.positions[0])
+
+
+def test_easy_fraction_picks_the_recipe(garment):
+    easy = generate_tasks(garment, n=2, seed=0, easy_fraction=1.0, batch=2)
+    assert (easy.kind == KIND_EASY).all()
+    hard = generate_tasks(garment, n=1, seed=0, easy_fraction=0.0, batch=1)
+    assert (hard.kind == KIND_HARD).all()
+
+
+def test_save_load_round_trip(tmp_path, tasks, garment):
+    path = tmp_path / "towel.npz"
+    tasks.save(path)
+    loaded = load_tasks(path, "towel")
+    np.testing.assert_array_equal(loaded.positions, tasks.positions)
+    np.testing.assert_array_equal(loaded.kind, tasks.kind)
+    np.testing.assert_array_equal(loaded.initial_coverage, tasks.initial_coverage)
+    assert loaded.garment.digest() == garment.digest()
+    assert loaded.sim_config == tasks.sim_config
+    assert loaded.meta["category"] == "towel" and loaded.meta["seed"] == 5
+    assert not (tmp_path / "towel.npz.tmp").exists()
+
+
+def test_storage_grid_is_fine_and_exact():
+    x = np.random.default_rng(0).uniform(-0.7, 0.7, (50, 3)).astype(np.float32)
+    on_grid = from_units(to_units(x))
+    assert np.abs(on_grid - x).max() <= 1.3e-5
+    np.testing.assert_array_equal(from_units(to_units(on_grid)), on_grid)
+    with pytest.raises(ValueError, match="cannot be stored"):
+        to_units(np.array([[0.0, 0.0, 0.9]]))
+
+
+def _rewrite(path, out, **changes):
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    for key, value in changes.items():
+        if key in arrays and key != "meta":
+            arrays[key] = value
+        else:
+            meta[key] = value
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(out, **arrays)
+    return out
+
+
+def test_bad_task_files_say_what_is_wrong(tmp_path, tasks):
+    good = tmp_path / "good.npz"
+    tasks.save(good)
+    with pytest.raises(FileNotFoundError, match="not found.*python -m taichi_cloth.tasks"):
+        load_tasks(tmp_path / "missing.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip file at all")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_tasks(junk)
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(good.read_bytes()[:2000])
+    with pytest.raises(ValueError, match="corrupt|lacks"):
+        load_tasks(truncated)
+    pickled = tmp_path / "pickled.npz"
+    with np.load(good, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["kind"] = np.array([{"evil": 1}] * len(tasks), dtype=object)
+    np.savez(pickled, **arrays)
+    with pytest.raises(ValueError, match="pickle"):
+        load_tasks(pickled)
+    with pytest.raises(ValueError, match="version"):
+        load_tasks(_rewrite(good, tmp_path / "old.npz", generator_version=0))
+    moved = np.load(good)["rest_positions"] + np.float32(0.01)
+    with pytest.raises(ValueError, match="hash"):
+        load_tasks(_rewrite(good, tmp_path / "edited.npz", rest_positions=moved))
+    with pytest.raises(ValueError, match="towel tasks.*'shirt'"):
+        load_tasks(good, "shirt")
+    with pytest.raises(ValueError, match="another garment.*proportion seed 3"):
+        load_tasks(good, "towel", garment=make_garment("towel", seed=3, spacing=SPACING))
+    assert load_tasks(good, "towel", garment=tasks.garment).garment.digest() == tasks.garment.digest()
+    with zipfile.ZipFile(good) as z:
+        assert all(not name.endswith(".pkl") for name in z.namelist())
+
+
+def test_generate_rejects_bad_arguments(garment):
+    with pytest.raises(ValueError, match="n must be"):
+        generate_tasks(garment, n=0)
+    with pytest.raises(ValueError, match="easy_fraction"):
+        generate_tasks(garment, n=1, easy_fraction=1.5)
+
+
+def test_command_line_writes_a_loadable_file_with_the_split_garment(tmp_path):
+    out = tmp_path / "t.npz"
+    run = subprocess.run([sys.executable, "-m", "taichi_cloth.tasks", "--category", "towel", "--split",
+                          "train", "--n", "1", "--spacing", "0.05", "--batch", "1", "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    loaded = load_tasks(out, "towel")
+    assert summary["tasks"] == len(loaded) == 1 and loaded.meta["split"] == "train"
+    assert loaded.garment.digest() == make_garment("towel", GARMENT_SEED["train"], 0.05).digest()
+    assert make_garment("shirt", GARMENT_SEED["train"]).digest() != \
+        make_garment("shirt", GARMENT_SEED["test"]).digest()
+    assert isinstance(loaded, TaskSet)
