@@ -350,7 +350,11 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
     """`num_envs` ClothUnfold environments in one simulator; arguments as ClothUnfoldEnv.
 
     Sub-environment b reset with seed s + b behaves exactly like ClothUnfoldEnv reset with that
-    seed. `reset(options={"task_index": [...]})` takes one task per environment.
+    seed. `reset(options={"task_index": [...], "reset_mask": [...]})` takes one task per environment
+    and resets only the masked ones. `autoreset_mode`: NEXT_STEP (default, Gymnasium's) resets an
+    ended sub-environment on the next step; DISABLED leaves it ended (its actions are ignored, its
+    reward is 0 and its flags False) until `reset` with a `reset_mask` brings it back, so a batch of
+    episodes can run to their ends side by side.
     """
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2,
                 "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -360,9 +364,14 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
                  sim_config: SimConfig | None = None, lift_height: float = 0.25,
                  place_height: float = 0.04, lift_speed: float = 0.5, move_speed: float = 0.3,
                  max_settle_frames: int = 90, render_mode: str | None = None,
-                 render_resolution: int = 256, arch: str = "cpu"):
+                 render_resolution: int = 256, arch: str = "cpu",
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        modes = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
+        if AutoresetMode(autoreset_mode) not in modes:
+            raise ValueError(f"autoreset_mode must be one of {[m.value for m in modes]}, got {autoreset_mode!r}")
+        self.metadata = {**self.metadata, "autoreset_mode": AutoresetMode(autoreset_mode)}
         self._setup(int(num_envs), render_mode, category, tasks, resolution, max_steps, reward,
                     sim_config, lift_height, place_height, lift_speed, move_speed,
                     max_settle_frames, render_resolution, arch)
@@ -411,20 +420,21 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
     def step(self, actions):
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        resetting = self._needs_reset.copy()
-        acting = ~resetting
+        autoreset = self.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+        resetting = self._needs_reset & autoreset
+        acting = ~self._needs_reset
         a = self._episodes.check_actions(actions, acting)
         if resetting.any():
             self._episodes.reset(resetting, self._draw_tasks(resetting))
         result = self._episodes.act(np.where(acting[:, None], a, 0.0), acting)
-        self._needs_reset = result["terminated"] | result["truncated"]
-        self._needs_reset[resetting] = False
+        self._needs_reset = np.where(acting, result["terminated"] | result["truncated"],
+                                     self._needs_reset & ~resetting)
         return (self._episodes.observations(), result["reward"], result["terminated"],
-                result["truncated"], self._infos(result, np.ones(self.num_envs, dtype=bool), resetting))
+                result["truncated"], self._infos(result, acting | resetting, ~acting))
 
-    def _infos(self, result: dict | None, present: np.ndarray, resetting: np.ndarray | None = None) -> dict:
+    def _infos(self, result: dict | None, present: np.ndarray, not_acting: np.ndarray | None = None) -> dict:
         """Gymnasium's vector info layout: one array per key plus a `_key` mask of where it is set."""
-        rows = [self._episodes.info(b, None if result is None or (resetting is not None and resetting[b])
+        rows = [self._episodes.info(b, None if result is None or (not_acting is not None and not_acting[b])
                                     else result) for b in range(self.num_envs)]
         infos = {}
         for key in rows[0]:

@@ -189,6 +189,24 @@ def test_vector_env_matches_single_envs(tasks):
         envs.step(np.array([[0.0, 0.0, 0.1, 0.1], [0.0, 0.0, 2.0, 0.0]]))
 
 
+def test_vector_env_without_autoreset_waits_for_reset(tasks):
+    envs = ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, resolution=RES, max_steps=1,
+                                autoreset_mode="Disabled")
+    envs.reset(options={"task_index": [0, 1]})
+    empty = np.array([[0.7, 0.7, 0.6, 0.6]] * 2)
+    _, _, _, truncated, _ = envs.step(empty)
+    assert truncated.all()
+    before = envs.positions().copy()
+    obs, reward, terminated, truncated, infos = envs.step(np.stack([pick_on(x, 0) for x in before]))
+    assert not (terminated | truncated).any() and (reward == 0).all() and not infos["_grasped"].any()
+    np.testing.assert_array_equal(envs.positions(), before)  # ended: nothing moved, nothing reset
+    envs.reset(options={"task_index": [2, 3], "reset_mask": np.array([False, True])})
+    obs, reward, terminated, truncated, infos = envs.step(np.stack([pick_on(x, 0) for x in envs.positions()]))
+    assert infos["_grasped"].tolist() == [False, True] and infos["grasped"][1] and truncated[1]
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, autoreset_mode="SameStep")
+
+
 def test_make_and_make_vec(tasks, tmp_path):
     path = tmp_path / "towel.npz"
     tasks.save(path)

@@ -1,0 +1,260 @@
+"""The observation-aligned action space: R rotations x S scales of the top-down image, one
+pick-and-place per pixel of every view.
+
+View (r, s) of an observation is the image turned by the angle phi_r = 2 pi r / R and zoomed out
+by scale_s (times the adaptive factor, which zooms in on a small crumpled cloth). Pixel (row, col)
+of that view is an action: pick at the world point under it, place `place_pixels` view pixels
+further along the view's +x axis, that is a world distance of place_pixels * pixel size * scale in
+the world direction phi_r (counter-clockwise from +x). One function, `view_to_image`, maps view
+pixels to image pixels: the views are warped with it (through `affine_grid`) and actions are
+decoded with it, so the two cannot disagree.
+
+    maps = ActionMaps(ActionMapConfig(), resolution=128)
+    views = maps.views(obs)                # (B, R, S, C, H, W) images, (B, R, S, H, W) valid mask
+    world = maps.decode(index, views)      # (B, 4) pick x, y, place x, y in metres
+"""
+import math
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from taichi_cloth.render import Camera
+
+
+@dataclass(frozen=True)
+class ActionMapConfig:
+    """Rotations, scales and validity rules of the spatial action space."""
+    rotations: int = 16                   # views turned 360 / rotations degrees apart
+    scales: tuple = (1.0, 1.5, 2.0, 2.5, 3.0)  # zoom-out factors (> 1 sees more of the table)
+    place_pixels: float = 10.0            # place = pick + this many view pixels along view +x
+    margin: int = 16                      # pick and place keep this many image pixels from the edge
+    adaptive: bool = True                 # scales x min(1, 1.5 * cloth extent / image size)
+
+    def __post_init__(self):
+        if int(self.rotations) != self.rotations or self.rotations < 1:
+            raise ValueError(f"rotations must be a positive integer, got {self.rotations!r}")
+        if not self.scales or min(self.scales) <= 0:
+            raise ValueError(f"scales must be positive numbers, got {self.scales!r}")
+        if not self.place_pixels > 0 or self.margin < 0:
+            raise ValueError(f"need place_pixels > 0 and margin >= 0, got {self.place_pixels}, {self.margin}")
+        object.__setattr__(self, "scales", tuple(float(s) for s in self.scales))
+
+
+@dataclass
+class Views:
+    """The R x S views of a batch of observations and what is needed to decode their pixels."""
+    images: torch.Tensor      # (B, R, S, C, H, W) float
+    valid: torch.Tensor       # (B, R, S, H, W) bool: the pixel is a valid action
+    theta: torch.Tensor       # (B, R, S, 2, 3) view -> image affine maps, normalised coordinates
+    scale: torch.Tensor       # (B, R, S) effective zoom of each view
+
+    @property
+    def flat_valid(self) -> torch.Tensor:
+        return self.valid.flatten(1)
+
+    def select(self, keep) -> "Views":
+        """The views of the observations where `keep` (B,) is true."""
+        k = torch.as_tensor(keep, device=self.valid.device)
+        return Views(self.images[k], self.valid[k], self.theta[k], self.scale[k])
+
+
+class ActionMaps:
+    """Builds the views of observations (on any device) and decodes flat action indices."""
+
+    def __init__(self, config: ActionMapConfig = ActionMapConfig(), resolution: int = 128,
+                 workspace: float = 1.44):
+        self.config, self.resolution = config, int(resolution)
+        if 2 * config.margin >= self.resolution:
+            raise ValueError(f"margin {config.margin} leaves no pixel of a {resolution}-pixel image")
+        self.camera = Camera(self.resolution, workspace)
+        self.shape = (config.rotations, len(config.scales), self.resolution, self.resolution)
+        self.n_actions = int(np.prod(self.shape))
+
+    # ------------------------------------------------------------------ geometry
+    def angles(self) -> torch.Tensor:
+        """(R,) world angle of the place direction of each rotation, radians counter-clockwise."""
+        return torch.arange(self.config.rotations, dtype=torch.float64) * (2 * math.pi / self.config.rotations)
+
+    def adaptive_factor(self, mask: torch.Tensor) -> torch.Tensor:
+        """(B,) min(1, 1.5 * cloth extent / image size): a small cloth is seen bigger."""
+        B, H, W = mask.shape
+        if not self.config.adaptive:
+            return torch.ones(B, dtype=torch.float64, device=mask.device)
+        rows, cols = mask.any(dim=2), mask.any(dim=1)
+        index = torch.arange(H, device=mask.device)
+        def span(on):
+            first = torch.where(on, index, H).min(dim=1).values
+            last = torch.where(on, index, -1).max(dim=1).values
+            return (last - first + 1).clamp(min=1)
+        extent = torch.maximum(span(rows), span(cols)).to(torch.float64)
+        return torch.clamp(1.5 * extent / H, max=1.0)
+
+    def view_matrices(self, factor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """theta (B, R, S, 2, 3) and scale (B, R, S): normalised view coords -> image coords.
+
+        In image coordinates x grows with the column (world +x) and y with the row (world -y), so a
+        world direction (cos phi, sin phi) is (cos phi, -sin phi): the view's x axis goes there.
+        """
+        phi = self.angles().to(factor.device)
+        scales = torch.tensor(self.config.scales, dtype=torch.float64, device=factor.device)
+        scale = factor[:, None, None] * scales[None, None, :] * torch.ones_like(phi)[None, :, None]
+        c, s = torch.cos(phi)[None, :, None], torch.sin(phi)[None, :, None]
+        theta = torch.zeros(*scale.shape, 2, 3, dtype=torch.float64, device=factor.device)
+        theta[..., 0, 0], theta[..., 0, 1] = scale * c, scale * s
+        theta[..., 1, 0], theta[..., 1, 1] = -scale * s, scale * c
+        return theta, scale
+
+    def view_to_image(self, theta: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Continuous image (row, col) of view pixels (row, col); theta (..., 2, 3) broadcasts."""
+        n = self.resolution
+        x = (2 * cols.to(torch.float64) + 1) / n - 1
+        y = (2 * rows.to(torch.float64) + 1) / n - 1
+        ix = theta[..., 0, 0] * x + theta[..., 0, 1] * y + theta[..., 0, 2]
+        iy = theta[..., 1, 0] * x + theta[..., 1, 1] * y + theta[..., 1, 2]
+        return ((iy + 1) * n - 1) / 2, ((ix + 1) * n - 1) / 2
+
+    # ------------------------------------------------------------------ views
+    def views(self, images: torch.Tensor, mask: torch.Tensor) -> Views:
+        """images (B, C, H, W) float, mask (B, H, W) of the cloth -> the R x S views and validity."""
+        self._check(images, mask)
+        mask = mask.bool()
+        theta, scale = self.view_matrices(self.adaptive_factor(mask))
+        B, R, S = theta.shape[:3]
+        view_images, on_cloth = self._warp(images, mask, theta.reshape(B * R * S, 2, 3), R * S)
+        H, W = images.shape[2:]
+        return Views(view_images.reshape(B, R, S, -1, H, W), on_cloth.reshape(B, R, S, H, W) & self._inside(theta),
+                     theta, scale)
+
+    def views_at(self, images: torch.Tensor, mask: torch.Tensor, rotation: torch.Tensor,
+                 scale_index: torch.Tensor) -> torch.Tensor:
+        """Only view (rotation[b], scale_index[b]) of each observation: (B, C, H, W). The same
+        matrices as `views`, for training on the executed action's view alone."""
+        self._check(images, mask)
+        theta, _ = self.view_matrices(self.adaptive_factor(mask.bool()))
+        b = torch.arange(len(images), device=images.device)
+        return self._warp(images, None, theta[b, rotation.long(), scale_index.long()], 1)[0]
+
+    def _check(self, images: torch.Tensor, mask: torch.Tensor) -> None:
+        B, C, H, W = images.shape
+        if (H, W) != (self.resolution, self.resolution) or mask.shape != (B, H, W):
+            raise ValueError(f"expected images (B, C, {self.resolution}, {self.resolution}) and mask "
+                             f"(B, {self.resolution}, {self.resolution}), got {tuple(images.shape)} "
+                             f"and {tuple(mask.shape)}")
+
+    @staticmethod
+    def _warp(images: torch.Tensor, mask: torch.Tensor | None, theta: torch.Tensor, per_image: int):
+        """Sample `per_image` views of every image through theta (B * per_image, 2, 3): bilinear
+        for the images, nearest for the mask (a view pixel is on cloth or not)."""
+        B, C, H, W = images.shape
+        grid = F.affine_grid(theta.to(images.dtype), (B * per_image, C, H, W), align_corners=False)
+        def warp(x, mode):
+            x = x[:, None].expand(B, per_image, *x.shape[1:]).reshape(B * per_image, *x.shape[1:])
+            return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
+        views = warp(images, "bilinear")
+        on_cloth = None if mask is None else warp(mask[:, None].to(images.dtype), "nearest")[:, 0] > 0.5
+        return views, on_cloth
+
+    def _inside(self, theta: torch.Tensor) -> torch.Tensor:
+        """(B, R, S, H, W): pick and place both land `margin` pixels inside the image."""
+        n, m = self.resolution, self.config.margin
+        rows = torch.arange(n, device=theta.device)[:, None].expand(n, n)
+        cols = torch.arange(n, device=theta.device)[None, :].expand(n, n)
+        t = theta[:, :, :, None, None]
+        ok = torch.ones(theta.shape[:3] + (n, n), dtype=torch.bool, device=theta.device)
+        for offset in (0.0, self.config.place_pixels):
+            r, c = self.view_to_image(t, rows, cols + offset)
+            # within [m - 0.5, n - 0.5 - m]: at least m whole pixels from each edge
+            ok &= (r >= m - 0.5) & (r <= n - 0.5 - m) & (c >= m - 0.5) & (c <= n - 0.5 - m)
+        return ok
+
+    # ------------------------------------------------------------------ actions
+    def unravel(self, index: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Flat indices (B,) -> (rotation, scale, row, col), each (B,)."""
+        index = torch.as_tensor(index).long()
+        if ((index < 0) | (index >= self.n_actions)).any():
+            raise ValueError(f"action index out of range [0, {self.n_actions}): {index.tolist()}")
+        R, S, H, W = self.shape
+        return index // (S * H * W), index // (H * W) % S, index // W % H, index % W
+
+    def decode(self, index: torch.Tensor, views: Views) -> np.ndarray:
+        """Flat action indices (B,) of `views` -> (B, 4) world pick x, y and place x, y, metres.
+
+        An index that is not a valid action of its observation raises ValueError."""
+        index = torch.as_tensor(index, device=views.valid.device).long().reshape(-1)
+        if index.shape[0] != views.valid.shape[0]:
+            raise ValueError(f"need one index per observation ({views.valid.shape[0]}), got {index.shape[0]}")
+        r, s, row, col = self.unravel(index)
+        b = torch.arange(len(index), device=index.device)
+        bad = ~views.valid[b, r, s, row, col]
+        if bad.any():
+            k = int(torch.nonzero(bad)[0])
+            raise ValueError(f"action index {int(index[k])} of observation {k} is not a valid action "
+                             "(off the cloth or too near the edge); sample from the valid mask")
+        theta = views.theta[b, r, s]
+        pick = self.view_to_image(theta, row, col)
+        place = self.view_to_image(theta, row, col + self.config.place_pixels)
+        out = np.empty((len(index), 4))
+        for k, (image_row, image_col) in enumerate((pick, place)):
+            x, y = self.camera.pixel_to_world(image_row.cpu().numpy(), image_col.cpu().numpy())
+            out[:, 2 * k], out[:, 2 * k + 1] = x, y
+        return out
+
+
+def observation_tensors(obs: dict, device="cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """Gym observations (batched dict of rgb, depth, mask) -> images (B, 4, H, W) and mask (B, H, W):
+    RGB in [0, 1] and depth in metres."""
+    rgb = torch.as_tensor(np.asarray(obs["rgb"]), device=device)
+    depth = torch.as_tensor(np.asarray(obs["depth"]), device=device)
+    mask = torch.as_tensor(np.asarray(obs["mask"]), device=device)
+    if rgb.ndim == 3:
+        rgb, depth, mask = rgb[None], depth[None], mask[None]
+    images = torch.cat([rgb.permute(0, 3, 1, 2).float() / 255.0, depth[:, None].float()], dim=1)
+    return images, mask.bool()
+
+
+def make_spatial_env(maps: ActionMapConfig = ActionMapConfig(), **kwargs) -> "SpatialActions":
+    """ClothUnfoldSpatial-v0: ClothUnfold-v0 (with `kwargs`) behind the spatial action space."""
+    from taichi_cloth.env import ClothUnfoldEnv
+    return SpatialActions(ClothUnfoldEnv(**kwargs), maps)
+
+
+class SpatialActions(gym.Wrapper):
+    """ClothUnfold-v0 with one Discrete(R*S*H*W) action per view pixel and the valid mask in the
+    observation (`action_mask`, int8), for masked-action RL libraries. Registered as
+    ClothUnfoldSpatial-v0 on import of `policy`."""
+
+    def __init__(self, env: gym.Env, config: ActionMapConfig = ActionMapConfig()):
+        super().__init__(env)
+        resolution = env.observation_space["rgb"].shape[0]
+        self.maps = ActionMaps(config, resolution, env.unwrapped.workspace)
+        self.action_space = gym.spaces.Discrete(self.maps.n_actions)
+        self.observation_space = gym.spaces.Dict({
+            **env.observation_space.spaces,
+            "action_mask": gym.spaces.MultiBinary(self.maps.n_actions)})
+        self._views = None
+
+    def _observe(self, obs: dict) -> dict:
+        self._views = self.maps.views(*observation_tensors(obs))
+        return {**obs, "action_mask": self._views.flat_valid[0].numpy().astype(np.int8)}
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return self._observe(obs), info
+
+    def step(self, action):
+        if self._views is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action) and not (isinstance(action, (int, np.integer))
+                                                           and 0 <= action < self.maps.n_actions):
+            raise ValueError(f"action must be an integer in [0, {self.maps.n_actions}), got {action!r}")
+        world = self.maps.decode(torch.tensor([int(action)]), self._views)[0]
+        obs, reward, terminated, truncated, info = self.env.step(world.astype(np.float32))
+        obs = self._observe(obs)
+        info = {**info, "world_action": world}
+        if not (terminated or truncated) and not obs["action_mask"].any():
+            terminated, info["end_reason"] = True, "no_valid_pick"
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,161 @@
+"""The observation-aligned action space: one geometry for warping and decoding, pinned down."""
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from policy.maps import ActionMapConfig, ActionMaps, SpatialActions, observation_tensors
+
+RES = 64
+CONFIG = ActionMapConfig(rotations=8, scales=(1.0, 2.0, 3.0), place_pixels=5, margin=4, adaptive=False)
+
+
+def one_hot(row, col, res=RES):
+    image = torch.zeros(1, 1, res, res)
+    image[0, 0, row, col] = 1.0
+    return image
+
+
+def full_mask(res=RES):
+    return torch.ones(1, res, res, dtype=torch.bool)
+
+
+def test_one_hot_pixel_decodes_to_its_world_point():
+    maps = ActionMaps(CONFIG, RES)
+    for row, col in [(30, 33), (25, 40), (36, 28)]:
+        views = maps.views(one_hot(row, col), full_mask())
+        target = np.array(maps.camera.pixel_to_world(row, col))
+        for r in range(CONFIG.rotations):
+            for s, scale in enumerate(CONFIG.scales):
+                flat = views.images[0, r, s, 0].flatten()
+                if flat.max() == 0:
+                    continue  # a zoomed-out view may step over a single pixel
+                best = int(flat.argmax())
+                index = ((r * len(CONFIG.scales) + s) * RES * RES) + best
+                world = maps.decode(torch.tensor([index]), views)[0]
+                # the brightest view pixel is the view sample nearest the one-hot pixel
+                error = np.linalg.norm(world[:2] - target) / maps.camera.pixel_size
+                assert error <= 0.5 * math.sqrt(2) * scale + 1e-9, (r, s, error)
+        assert views.images[0, :, 0, 0].amax(dim=(1, 2)).min() > 0.2  # scale 1 sees it in every turn
+
+
+def test_rotation_direction_and_place_distance_are_pinned():
+    maps = ActionMaps(CONFIG, RES)
+    views = maps.views(torch.zeros(1, 4, RES, RES), full_mask())
+    centre = RES // 2
+    for r in range(CONFIG.rotations):
+        for s, scale in enumerate(CONFIG.scales):
+            index = ((r * len(CONFIG.scales) + s) * RES + centre) * RES + centre
+            if not views.valid[0, r, s, centre, centre]:
+                continue
+            pick_x, pick_y, place_x, place_y = maps.decode(torch.tensor([index]), views)[0]
+            angle = math.atan2(place_y - pick_y, place_x - pick_x) % (2 * math.pi)
+            assert angle == pytest.approx(2 * math.pi * r / CONFIG.rotations, abs=1e-9)
+            distance = math.hypot(place_x - pick_x, place_y - pick_y)
+            assert distance == pytest.approx(CONFIG.place_pixels * maps.camera.pixel_size * scale, rel=1e-9)
+    # rotation 2 of 8 is a quarter turn counter-clockwise: the place is straight up (+y) the table
+    assert 2 * math.pi * 2 / CONFIG.rotations == pytest.approx(math.pi / 2)
+
+
+def test_quarter_turn_view_is_the_image_rotated():
+    maps = ActionMaps(CONFIG, RES)
+    image = torch.rand(1, 1, RES, RES, generator=torch.Generator().manual_seed(0))
+    views = maps.views(image, full_mask())
+    quarter = views.images[0, 2, 0, 0]  # 90 degrees, scale 1: samples fall on pixel centres
+    rows, cols = torch.meshgrid(torch.arange(RES), torch.arange(RES), indexing="ij")
+    src_r, src_c = maps.view_to_image(views.theta[0, 2, 0], rows, cols)
+    src_r, src_c = src_r.round().long(), src_c.round().long()
+    inside = (src_r >= 0) & (src_r < RES) & (src_c >= 0) & (src_c < RES)
+    torch.testing.assert_close(quarter[inside], image[0, 0][src_r[inside], src_c[inside]])
+    # the view's +x axis is the image's "up": one step right in the view is one row up in the image
+    r0, c0 = maps.view_to_image(views.theta[0, 2, 0], torch.tensor(10), torch.tensor(10))
+    r1, c1 = maps.view_to_image(views.theta[0, 2, 0], torch.tensor(10), torch.tensor(11))
+    assert float(r1 - r0) == pytest.approx(-1.0) and float(c1 - c0) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_valid_mask_rules():
+    maps = ActionMaps(CONFIG, RES)
+    mask = torch.zeros(1, RES, RES, dtype=torch.bool)
+    mask[0, 20:44, 24:40] = True
+    views = maps.views(torch.zeros(1, 4, RES, RES), mask)
+    valid = views.valid[0]
+    assert valid.any()
+    indices = torch.nonzero(valid.flatten())[:, 0]
+    world = maps.decode(indices, _repeat(views, len(indices)))
+    half = maps.camera.workspace / 2 - CONFIG.margin * maps.camera.pixel_size
+    assert np.abs(world).max() <= half + 0.5 * maps.camera.pixel_size + 1e-9
+    rows, cols = maps.camera.world_to_pixel(world[:, 0], world[:, 1])
+    assert mask[0, np.rint(rows).astype(int), np.rint(cols).astype(int)].all()  # every pick on cloth
+    off_cloth = ((0 * len(CONFIG.scales) + 0) * RES + 5) * RES + 5
+    with pytest.raises(ValueError, match="not a valid action"):
+        maps.decode(torch.tensor([off_cloth]), views)
+    with pytest.raises(ValueError, match="out of range"):
+        maps.decode(torch.tensor([maps.n_actions]), views)
+    empty = maps.views(torch.zeros(1, 4, RES, RES), torch.zeros(1, RES, RES, dtype=torch.bool))
+    assert not empty.valid.any()
+
+
+def _repeat(views, n):
+    from policy.maps import Views
+    return Views(views.images.expand(n, *views.images.shape[1:]), views.valid.expand(n, *views.valid.shape[1:]),
+                 views.theta.expand(n, *views.theta.shape[1:]), views.scale.expand(n, *views.scale.shape[1:]))
+
+
+def test_adaptive_factor_zooms_in_on_small_cloth():
+    maps = ActionMaps(ActionMapConfig(rotations=4, scales=(1.0, 2.0), margin=4, place_pixels=5), RES)
+    small = torch.zeros(2, RES, RES, dtype=torch.bool)
+    small[0, 30:38, 28:34] = True   # extent 8 px
+    small[1, 2:62, 10:20] = True    # extent 60 px
+    factor = maps.adaptive_factor(small)
+    assert factor.tolist() == pytest.approx([1.5 * 8 / RES, 1.0])
+    views = maps.views(torch.zeros(2, 4, RES, RES), small)
+    assert views.scale[0, 0].tolist() == pytest.approx([1.5 * 8 / RES, 3 * 8 / RES])
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="rotations"):
+        ActionMapConfig(rotations=0)
+    with pytest.raises(ValueError, match="margin"):
+        ActionMaps(ActionMapConfig(margin=40), RES)
+    maps = ActionMaps(CONFIG, RES)
+    with pytest.raises(ValueError, match="expected images"):
+        maps.views(torch.zeros(1, 4, 32, 32), full_mask(32))
+
+
+def test_spatial_wrapper(tmp_path):
+    from taichi_cloth.garments import make_garment
+    from taichi_cloth.tasks import generate_tasks
+    import policy  # noqa: F401  (registers ClothUnfoldSpatial-v0)
+
+    path = tmp_path / "towel.npz"
+    generate_tasks(make_garment("towel", seed=0, spacing=0.05), n=1, seed=0, batch=1).save(path)
+    env = gym.make("ClothUnfoldSpatial-v0", category="towel", tasks=str(path), resolution=RES,
+                   maps=CONFIG)
+    obs, info = env.reset(seed=0)
+    mask = obs["action_mask"]
+    assert mask.shape == (CONFIG.rotations * len(CONFIG.scales) * RES * RES,)
+    assert mask.dtype == np.int8 and mask.any() and env.action_space.n == mask.size
+    index = int(np.flatnonzero(mask)[len(np.flatnonzero(mask)) // 2])
+    maps = ActionMaps(CONFIG, RES)
+    expected = maps.decode(torch.tensor([index]), maps.views(*observation_tensors(obs)))[0]
+    obs, reward, terminated, truncated, info = env.step(index)
+    np.testing.assert_allclose(info["world_action"], expected)
+    assert info["grasped"]
+    with pytest.raises(ValueError, match="not a valid action|must be an integer"):
+        env.step(int(np.flatnonzero(obs["action_mask"] == 0)[0]))
+    assert isinstance(env.unwrapped, gym.Env) and not isinstance(env.unwrapped, SpatialActions)
+
+
+def test_single_views_match_the_full_set():
+    maps = ActionMaps(CONFIG, RES)
+    images = torch.rand(3, 4, RES, RES, generator=torch.Generator().manual_seed(1))
+    mask = torch.zeros(3, RES, RES, dtype=torch.bool)
+    mask[:, 10:50, 20:30] = True
+    views = maps.views(images, mask)
+    rotation, scale = torch.tensor([0, 3, 7]), torch.tensor([2, 0, 1])
+    single = maps.views_at(images, mask, rotation, scale)
+    torch.testing.assert_close(single, views.images[torch.arange(3), rotation, scale])
+    kept = views.select(np.array([False, True, True]))
+    assert kept.images.shape[0] == 2 and torch.equal(kept.valid[0], views.valid[1])
