@@ -51,13 +51,9 @@ class RandomPolicy:
     """Uniform over the valid actions of a preset's action maps (seeded)."""
 
     def __init__(self, seed: int = 0, preset: str = "cpu"):
-        from policy.maps import ActionMapConfig, ActionMaps
-        from train import PRESETS
-        p = PRESETS[preset]
-        self.name, self.resolution = "random", p["resolution"]
-        scales = tuple(float(s) for s in p["scales"].split(","))
-        self.maps = ActionMaps(ActionMapConfig(p["rotations"], scales, p["place_pixels"], p["margin"]),
-                               self.resolution)
+        from train import PRESETS, action_maps
+        self.name, self.resolution = "random", PRESETS[preset]["resolution"]
+        self.maps = action_maps(PRESETS[preset])
         self.generator = torch.Generator().manual_seed(seed)
 
     def act(self, views) -> torch.Tensor:

@@ -23,7 +23,6 @@ import argparse
 import json
 import math
 import os
-import random
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -101,6 +100,15 @@ PRESETS = {
 }
 # what defines the network and its inputs: a checkpoint is only usable with the same values
 ARCHITECTURE = ("resolution", "rotations", "scales", "place_pixels", "margin", "width", "depth")
+
+
+def action_maps(values, workspace: float = 1.44):
+    """The ActionMaps of a run's (or a preset's) resolution, rotations, scales, place_pixels, margin."""
+    from policy.maps import ActionMapConfig, ActionMaps
+    v = values if isinstance(values, dict) else asdict(values)
+    scales = tuple(float(s) for s in str(v["scales"]).split(","))
+    return ActionMaps(ActionMapConfig(v["rotations"], scales, v["place_pixels"], v["margin"]),
+                      v["resolution"], workspace)
 
 
 def parse_args(argv=None) -> Args:
@@ -253,7 +261,6 @@ class Run:
     """Everything one rank of one training run holds; `play_round()` plays one round of episodes."""
 
     def __init__(self, args: Args):
-        from policy.maps import ActionMapConfig, ActionMaps
         from policy.unet import UNet, UNetConfig
         from taichi_cloth.env import ClothUnfoldVectorEnv
         from taichi_cloth.render import flat_area
@@ -272,8 +279,6 @@ class Run:
         if args.threads:
             torch.set_num_threads(args.threads)
         seed = args.seed + 1000 * self.rank
-        random.seed(seed)
-        np.random.seed(seed)
         torch.manual_seed(args.seed)  # the same initial weights on every rank
         self.rng = np.random.default_rng(seed)             # tasks and exploration
         self.sampler = torch.Generator().manual_seed(seed)  # stage 2 action sampling
@@ -286,9 +291,7 @@ class Run:
         self.rest = garment.rest_positions.astype(np.float64)
         self.rest[:, :2] -= self.rest[:, :2].mean(axis=0)
         self.flat_area = flat_area(garment.rest_positions, garment.faces)
-        scales = tuple(float(s) for s in str(args.scales).split(","))
-        self.maps = ActionMaps(ActionMapConfig(args.rotations, scales, args.place_pixels, args.margin),
-                               args.resolution, self.envs.workspace)
+        self.maps = action_maps(args, self.envs.workspace)
         self.unet_config = UNetConfig(width=args.width, depth=args.depth)
         self.actor = UNet(self.unet_config).to(self.device)
         self.critic = Critic(UNet(self.unet_config), self.maps.n_actions).to(self.device) \
@@ -613,8 +616,7 @@ def episode_samples(run: Run, records: list[dict]) -> list[dict]:
     args = run.args
     B = len(records[0]["acting"])
     with torch.no_grad():
-        last_images, last_mask, last_views = run.last_obs
-        last_value = run.critic(last_views.images).cpu()
+        last_value = run.critic(run.last_obs[2].images).cpu()
     samples = []
     for b in range(B):
         steps = [k for k, r in enumerate(records) if r["acting"][b]]

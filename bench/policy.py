@@ -21,10 +21,9 @@ import torch
 HERE, ROOT = Path(__file__).resolve().parent, Path(__file__).resolve().parent.parent
 sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != HERE]
 
-from policy.maps import ActionMapConfig, ActionMaps
 from policy.sampling import MaskedCategorical
 from policy.unet import UNet, UNetConfig, n_parameters
-from train import PRESETS
+from train import PRESETS, action_maps
 
 
 def best_of(n: int, fn) -> float:
@@ -40,8 +39,7 @@ def best_of(n: int, fn) -> float:
 
 def bench(preset: str, batch: int, device: str) -> dict:
     p = PRESETS[preset]
-    scales = tuple(float(s) for s in p["scales"].split(","))
-    maps = ActionMaps(ActionMapConfig(p["rotations"], scales, p["place_pixels"], p["margin"]), p["resolution"])
+    maps = action_maps(p)
     unet = UNet(UNetConfig(width=p["width"], depth=p["depth"])).to(device)
     n = p["resolution"]
     images = torch.rand(batch, 4, n, n, device=device)

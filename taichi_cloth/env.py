@@ -105,9 +105,9 @@ class _Episodes:
         self.workspace = float(self.tasks.meta.get("workspace", 1.44))
         self.sim = ClothSim(garment, batch, self.sim_config)
         colour = CATEGORY_COLOURS.get(garment.category, CATEGORY_COLOURS["shirt"])
-        self.camera = Camera(resolution, self.workspace)
         self.renderer = Renderer(garment.faces, garment.n_particles, batch, resolution,
                                  self.workspace, colour=colour, layer=garment.layer)
+        self.camera = self.renderer.camera
         self.render_resolution, self._colour = render_resolution, colour
         self._frame_renderer = None  # made on the first render()
         self.flat_area = flat_area(garment.rest_positions, garment.faces, self.workspace)
@@ -124,7 +124,7 @@ class _Episodes:
         self.steps = np.zeros(B, dtype=np.int64)
         self.coverage = np.zeros(B)
         self.initial_coverage = np.zeros(B)
-        self.ended = np.zeros(B, dtype=bool)
+        self.ended = np.ones(B, dtype=bool)  # no episode yet: every environment waits for a reset
         self.end_reason = np.full(B, None, dtype=object)
         self.last_action = np.full((B, 4), np.nan)
         self._images = None
@@ -381,7 +381,6 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
-        self._needs_reset = np.ones(self.num_envs, dtype=bool)
 
     def positions(self) -> np.ndarray:
         """(B, N, 3) particle positions, metres."""
@@ -409,7 +408,6 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
         if index is None:
             tasks = self._draw_tasks(mask)
         self._episodes.reset(mask, tasks)
-        self._needs_reset[mask] = False
         self._started = True
         return self._episodes.observations(), self._infos(None, mask)
 
@@ -421,14 +419,12 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         autoreset = self.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
-        resetting = self._needs_reset & autoreset
-        acting = ~self._needs_reset
+        resetting = self._episodes.ended & autoreset
+        acting = ~self._episodes.ended
         a = self._episodes.check_actions(actions, acting)
         if resetting.any():
             self._episodes.reset(resetting, self._draw_tasks(resetting))
         result = self._episodes.act(np.where(acting[:, None], a, 0.0), acting)
-        self._needs_reset = np.where(acting, result["terminated"] | result["truncated"],
-                                     self._needs_reset & ~resetting)
         return (self._episodes.observations(), result["reward"], result["terminated"],
                 result["truncated"], self._infos(result, acting | resetting, ~acting))
 
