@@ -1,170 +1,446 @@
-"""Evaluate a policy with the paper's protocol: hard test tasks, 10 steps, masked argmax.
+"""Evaluate policies with the paper's protocol: hard test tasks, at most 10 steps, masked argmax.
 
-    python eval.py --policy runs/pretrained-cpu/checkpoint.pt --categories shirt --episodes 50
-    python eval.py --policy random --categories shirt,pants,jumpsuit,skirt,dress --json out.json
+    python eval.py                                     # the shipped ClothPPO on the five shipped test sets
+    python eval.py --policy random,pretrained,ppo-scratch,clothppo --json results.json --markdown results.md
+    python eval.py --policy runs/clothppo-cpu/checkpoint.pt --categories shirt --episodes 20
+    python eval.py --policy pretrained,clothppo --categories shirt --visualise 3 --mp4   # outputs/eval/
+    python eval.py --tasks my-pants.npz                # a task file of your own (python -m taichi_cloth.tasks)
 
-For every category the tasks are the first `--episodes` of assets/tasks/<category>-test.npz (or of
-the files given by --tasks), all policies see the same ones. Reported per category: mean final
-coverage / mean delta coverage (final - initial) / percent positive (share of actions that raised
-the coverage), the mean best coverage over each episode, and a 95% confidence interval of the mean
-final coverage.
+Every policy sees the same tasks: the first `--episodes` of assets/tasks/<category>-test.npz (or of
+the files --tasks names). Reported per category, as in the paper's Table 1: mean final coverage /
+mean delta coverage (final - initial) / percent positive (share of actions that raised the
+coverage); then the mean best coverage over each episode and a 95% confidence interval of the mean
+final coverage. `--visualise` draws, for the tasks it names, a strip of the episode of every
+policy (pick dot, place arrow, coverage) and its first step's action probabilities; `--mp4` adds
+videos. The numbers do not depend on --num-envs, --categories, --visualise or the other tasks
+evaluated: the random policy draws every episode from its own seeded stream.
 """
 import argparse
 import json
 import math
+import os
 import time
+from dataclasses import asdict
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 CATEGORY_ORDER = ("shirt", "pants", "jumpsuit", "skirt", "dress")
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
 NAMED = ("random", "pretrained", "ppo-scratch", "clothppo")  # the shipped cpu-preset policies
+LABELS = {"random": "random (masked uniform)", "pretrained": "Cloth Funnels-P (stage 1, greedy)",
+          "ppo-scratch": "PPO from scratch", "clothppo": "ClothPPO"}
+RENDER_SIZE = 512  # episode pictures are rendered at this size, then cropped to the cloth
+
+
+def describe_space(policy) -> str:
+    c = policy.maps.config
+    return (f"{policy.resolution} px, {c.rotations} rotations x scales {','.join(f'{s:g}' for s in c.scales)}, "
+            f"place {c.place_pixels:g} px, margin {c.margin}")
 
 
 class CheckpointPolicy:
     """Masked argmax over the checkpoint's value (stage 1) or logit (stage 2) maps."""
 
-    def __init__(self, path: str, device: str = "cpu"):
+    def __init__(self, path: str | Path, device: str = "cpu"):
         from policy.maps import ActionMapConfig, ActionMaps
         from policy.unet import UNet, UNetConfig
         from train import load_checkpoint
         ckpt = load_checkpoint(path)
-        self.name, self.config = str(path), ckpt["config"]
+        if "unet" not in ckpt or "maps" not in ckpt:
+            raise ValueError(f"{path} is a training resume file, not a policy: evaluate the "
+                             f"checkpoint.pt beside it")
+        self.preset = ckpt["preset"]
         self.resolution = int(ckpt["config"]["resolution"])
         maps = ckpt["maps"]
         self.maps = ActionMaps(ActionMapConfig(maps["rotations"], tuple(maps["scales"]), maps["place_pixels"],
                                                maps["margin"], maps["adaptive"]), self.resolution)
         self.unet = UNet(UNetConfig(**ckpt["unet"])).to(device).eval()
-        self.unet.load_state_dict(ckpt["actor"])
+        try:
+            self.unet.load_state_dict(ckpt["actor"])
+        except RuntimeError as e:
+            raise ValueError(f"checkpoint {path}: its weights do not fit the architecture it records "
+                             f"({str(e).splitlines()[0]}); the file is damaged or edited, train it again") from e
+        self.logit_scale = float(ckpt["config"].get("logit_scale", 1.0))
+        self.distribution = f"softmax({self.logit_scale:g} x score)"
         self.device = device
 
-    def act(self, views) -> torch.Tensor:
-        from policy.sampling import MaskedCategorical
+    def begin(self) -> None:
+        """A new evaluation starts (nothing to reset: the policy is deterministic)."""
+
+    def scores(self, views) -> torch.Tensor:
         with torch.no_grad():
-            scores = self.unet(views.images.flatten(0, 2).to(self.device)).reshape(len(views.images), -1)
-        return MaskedCategorical(scores.cpu(), views.flat_valid.cpu()).argmax()
+            out = self.unet(views.images.flatten(0, 2).to(self.device))
+        return out.reshape(len(views.images), -1).cpu()
+
+    def act(self, views, tasks=None) -> torch.Tensor:
+        from policy.sampling import MaskedCategorical
+        return MaskedCategorical(self.scores(views), views.flat_valid.cpu()).argmax()
+
+    def probabilities(self, views) -> torch.Tensor:
+        """(B, R, S, H, W): the stage 2 sampling distribution, softmax(logit_scale x score) over valid actions."""
+        from policy.sampling import MaskedCategorical
+        probs = MaskedCategorical(self.logit_scale * self.scores(views), views.flat_valid.cpu()).probs
+        return probs.reshape(views.valid.shape)
 
 
 class RandomPolicy:
-    """Uniform over the valid actions of a preset's action maps (seeded)."""
+    """Uniform over the valid actions of given action maps. Each task's episode draws from its own
+    stream, seeded by (seed, task), so its actions do not depend on what else is evaluated."""
+    distribution = "uniform over the valid actions"
 
-    def __init__(self, seed: int = 0, preset: str = "cpu"):
+    def __init__(self, maps, resolution: int, seed: int = 0, preset: str = "cpu"):
+        self.maps, self.resolution, self.seed, self.preset = maps, int(resolution), int(seed), preset
+        self.streams = {}
+
+    @classmethod
+    def of_preset(cls, preset: str = "cpu", seed: int = 0) -> "RandomPolicy":
         from train import PRESETS, action_maps
-        self.name, self.resolution = "random", PRESETS[preset]["resolution"]
-        self.maps = action_maps(PRESETS[preset])
-        self.generator = torch.Generator().manual_seed(seed)
+        return cls(action_maps(PRESETS[preset]), PRESETS[preset]["resolution"], seed, preset)
 
-    def act(self, views) -> torch.Tensor:
+    def begin(self) -> None:
+        """A new evaluation starts: every task's stream starts again."""
+        self.streams = {}
+
+    def stream(self, task: int) -> torch.Generator:
+        if task not in self.streams:
+            state = np.random.SeedSequence([self.seed, int(task)]).generate_state(1)[0]
+            self.streams[task] = torch.Generator().manual_seed(int(state))
+        return self.streams[task]
+
+    def act(self, views, tasks) -> torch.Tensor:
         from policy.sampling import uniform_valid
-        return uniform_valid(views.flat_valid.cpu()).sample(self.generator)
+        valid = views.flat_valid.cpu()
+        return torch.cat([uniform_valid(valid[k:k + 1]).sample(self.stream(int(t))) for k, t in enumerate(tasks)])
+
+    def probabilities(self, views) -> torch.Tensor:
+        valid = views.valid.cpu().float()
+        return valid / valid.flatten(1).sum(dim=1).clamp(min=1)[:, None, None, None, None]
 
 
-def load_policy(spec: str, seed: int = 0):
-    """`random`, a shipped policy's name (assets/checkpoints/<name>.pt) or a checkpoint path."""
-    if spec == "random":
-        return RandomPolicy(seed)
-    if spec in NAMED:
-        spec = str(CHECKPOINTS / f"{spec}.pt")
-    if not Path(spec).is_file():
+def load_policy(spec: str, device: str = "cpu"):
+    """A shipped policy's name (assets/checkpoints/<name>.pt) or a checkpoint path."""
+    path = CHECKPOINTS / f"{spec}.pt" if spec in NAMED else Path(spec)
+    if spec in NAMED and not path.is_file():
+        raise SystemExit(f"the shipped checkpoint {path} is missing: restore it (git checkout -- {path}) "
+                         f"or train it with the commands in README.md")
+    if not path.is_file():
         raise SystemExit(f"unknown policy {spec!r}: give a checkpoint path or one of {list(NAMED)}")
-    return CheckpointPolicy(spec)
+    try:
+        return CheckpointPolicy(path, device)
+    except ValueError as e:
+        raise SystemExit(str(e)) from e
 
 
-def evaluate(policy, tasks_path: str, episodes: int, num_envs: int, max_steps: int = 10, progress=None) -> dict:
-    """Run `episodes` test tasks (the first ones of the file) and return per-episode metrics."""
-    from policy.maps import observation_tensors
+def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, device: str = "cpu") -> list:
+    """The policies of one table, which share one action space: the preset's if given, else the
+    first checkpoint's (else the cpu preset's). `random` samples that action space."""
+    from train import PRESETS
+    if preset is not None and preset not in PRESETS:
+        raise SystemExit(f"unknown preset {preset!r}; choose from {list(PRESETS)}")
+    loaded = {s: load_policy(s, device) for s in specs if s != "random"}
+    if preset is not None or not loaded:
+        reference, source = RandomPolicy.of_preset(preset or "cpu", seed), f"the {preset or 'cpu'!r} preset"
+    else:
+        first, policy = next(iter(loaded.items()))
+        reference, source = RandomPolicy(policy.maps, policy.resolution, seed, policy.preset), f"checkpoint {first}"
+    for spec, policy in loaded.items():
+        if (policy.resolution, asdict(policy.maps.config)) != (reference.resolution, asdict(reference.maps.config)):
+            raise SystemExit(
+                f"checkpoint {spec} (preset {policy.preset!r}: {describe_space(policy)}) has another action "
+                f"space than {source} ({describe_space(reference)}); one table compares policies on one "
+                f"action space: evaluate it on its own, or with --preset {policy.preset} and policies of that preset")
+    return [reference if s == "random" else loaded[s] for s in specs]
+
+
+def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -> dict[str, Path]:
+    """category -> test task file, each checked and holding at least `episodes` tasks. `tasks` is
+    a folder of <category>-test.npz files (default assets/tasks/) or one task file, whose own
+    category is used."""
+    from taichi_cloth.tasks import default_task_file, generate_command, load_tasks
+
+    def check(path: Path, category: str | None):
+        try:
+            task_set = load_tasks(path, category)
+        except (ValueError, FileNotFoundError) as e:
+            raise SystemExit(str(e)) from e
+        if categories and task_set.garment.category not in categories:
+            raise SystemExit(f"task file {path} holds {task_set.garment.category} tasks, not "
+                             f"{','.join(categories)}: drop --categories, or give the {categories[0]} task file")
+        if len(task_set) < episodes:
+            c = task_set.garment.category
+            raise SystemExit(f"{path} holds {len(task_set)} tasks, fewer than --episodes {episodes}: pass "
+                             f"--episodes {len(task_set)} or make more with: "
+                             f"{generate_command(c, 'test', str(path)).replace('--n 200', f'--n {episodes}')}")
+        return task_set
+
+    if tasks is not None and Path(tasks).is_file():
+        if categories and len(categories) > 1:
+            raise SystemExit(f"--tasks {tasks} is one task file (one category): pass one category or a folder")
+        return {check(Path(tasks), None).garment.category: Path(tasks)}
+    if tasks is not None and not Path(tasks).is_dir():
+        raise SystemExit(f"--tasks {tasks}: no such task file or folder")
+    files = {}
+    for c in categories or list(CATEGORY_ORDER):
+        files[c] = Path(tasks) / f"{c}-test.npz" if tasks else default_task_file(c)
+        if not files[c].is_file():
+            raise SystemExit(f"no {c} test tasks: {files[c]} not found; make them with: "
+                             f"{generate_command(c, 'test', str(files[c]))}, or pick categories with --categories")
+        check(files[c], c)  # another category's file under this name is a clear error
+    return files
+
+
+def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10, progress=None,
+             pictures: dict | None = None) -> dict:
+    """Run the first `episodes` tasks of a file and return per-episode metrics. `pictures`, if
+    given, maps task indices to empty lists; each receives one dict per step of that task's episode
+    ({"frame", "world", "coverage", "index", "images", "mask"}: the state before the step, the
+    action, and the policy's input), then {"frame", "coverage"} of the final state."""
+    from policy.episodes import NO_VALID_PICK, play_episodes
     from taichi_cloth.env import ClothUnfoldVectorEnv
     envs = ClothUnfoldVectorEnv(min(num_envs, episodes), category=None, tasks=tasks_path,
-                                resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled")
-    if episodes > len(envs.tasks):
-        raise SystemExit(f"{tasks_path} holds {len(envs.tasks)} tasks, fewer than --episodes {episodes}")
-    B = envs.num_envs
-    initial, final, best, improved, actions = [], [], [], 0, 0
+                                resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled",
+                                render_resolution=RENDER_SIZE)
+    B, pictures = envs.num_envs, {} if pictures is None else pictures
+    policy.begin()
+    out = {k: [] for k in ("task", "initial", "final", "best", "steps", "end_reason")}
+    improved = actions = 0
     for start in range(0, episodes, B):
         n = min(B, episodes - start)
-        mask = np.arange(B) < n
-        task = np.where(mask, start + np.arange(B), 0)
-        obs, info = envs.reset(options={"task_index": task, "reset_mask": mask})
-        alive, cover = mask.copy(), info["coverage"].copy()
-        top = cover.copy()
-        while alive.any():
-            views = policy.maps.views(*observation_tensors(obs))
-            alive &= views.flat_valid.any(dim=1).numpy()  # no valid pick left: the episode ends
-            if not alive.any():
-                break
+        task = np.where(np.arange(B) < n, start + np.arange(B), 0)
+
+        def choose(views, acting):
             index = torch.zeros(B, dtype=torch.long)
-            keep = torch.as_tensor(alive)
-            index[keep] = policy.act(views.select(keep))
-            world = np.zeros((B, 4))
-            world[alive] = policy.maps.decode(index[keep], views.select(keep))
-            obs, reward, terminated, truncated, info = envs.step(world)
-            improved += int(info["improved"][alive].sum())
-            actions += int(alive.sum())
-            cover = np.where(alive, info["coverage"], cover)
-            top = np.maximum(top, cover)
-            alive &= ~(terminated | truncated)
-        initial += list(info["initial_coverage"][:n])
-        final += list(cover[:n])
-        best += list(top[:n])
+            keep = torch.as_tensor(acting)
+            index[keep] = policy.act(views.select(keep), task[acting])
+            return index, {}
+
+        drawn = {b: pictures[int(task[b])] for b in range(n) if int(task[b]) in pictures}
+        finished = set()
+
+        def draw(world, acting):
+            """Before each step: the state and action of every drawn episode still going, and
+            the end state of one that has just ended (before any placeholder step moves it)."""
+            frames = envs.frames(world)
+            for b, steps in drawn.items():
+                if acting[b]:
+                    steps.append({"frame": frames[b], "world": world[b]})
+                elif b not in finished:
+                    steps.append({"frame": frames[b]})
+                    finished.add(b)
+
+        records, _, initial = play_episodes(envs, policy.maps, choose, task, reset_mask=np.arange(B) < n,
+                                            before_step=draw if drawn else None)
+        final, best, steps = initial.copy(), initial.copy(), np.zeros(B, dtype=int)
+        reason = np.full(B, NO_VALID_PICK, dtype=object)
+        for r in records:
+            a = r["acting"]
+            final = np.where(a, r["coverage"], final)
+            best = np.where(a, np.maximum(best, r["coverage"]), best)
+            steps += a
+            reason = np.where(a & (r["terminated"] | r["truncated"]), r["end_reason"], reason)
+            improved += int(r["improved"][a].sum())
+            actions += int(a.sum())
+        if drawn:
+            frames = envs.frames(np.full((B, 4), np.nan))
+        for b, pics in drawn.items():
+            if b not in finished:
+                pics.append({"frame": frames[b]})
+            for picture, r in zip(pics, [r for r in records if r["acting"][b]]):
+                picture.update(coverage=float(r["coverage_before"][b]), index=int(r["index"][b]),
+                               images=r["images"][b:b + 1], mask=r["mask"][b:b + 1])
+            pics[-1]["coverage"] = float(final[b])
+        for key, value in (("task", task), ("initial", initial), ("final", final), ("best", best),
+                           ("steps", steps), ("end_reason", reason)):
+            out[key] += list(value[:n])
         if progress is not None:
             progress.update(n)
-    return {"initial": np.array(initial), "final": np.array(final), "best": np.array(best),
-            "improved": improved, "actions": actions}
+    result = {k: np.array(v) for k, v in out.items() if k != "end_reason"}
+    return {**result, "end_reason": [str(r) for r in out["end_reason"]], "improved": improved, "actions": actions}
 
 
 def summarise(result: dict) -> dict:
     final = result["final"]
-    half_width = 1.96 * final.std(ddof=1) / math.sqrt(len(final)) if len(final) > 1 else float("nan")
+    half_width = 1.96 * final.std(ddof=1) / math.sqrt(len(final)) if len(final) > 1 else None
+    per_episode = {k: [round(float(v), 5) for v in result[k]] for k in ("initial", "final", "best")}
+    for key in ("task", "steps", "end_reason"):
+        if key in result:
+            per_episode[key] = [v if isinstance(v, str) else int(v) for v in result[key]]
     return {"episodes": len(final), "initial_coverage": float(result["initial"].mean()),
-            "final_coverage": float(final.mean()), "final_coverage_ci95": float(half_width),
+            "final_coverage": float(final.mean()),
+            "final_coverage_ci95": None if half_width is None else float(half_width),
             "delta_coverage": float((final - result["initial"]).mean()),
             "percent_positive": 100.0 * result["improved"] / max(result["actions"], 1),
-            "best_coverage": float(result["best"].mean()),
-            "per_episode": {k: [round(float(v), 5) for v in result[k]] for k in ("initial", "final", "best")}}
+            "best_coverage": float(result["best"].mean()), "per_episode": per_episode}
 
 
-def markdown(policy: str, rows: dict) -> str:
-    head = "| policy | " + " | ".join(rows) + " |\n|---|" + "---|" * len(rows) + "\n"
-    cells = [f"{100 * r['final_coverage']:.1f} / {100 * r['delta_coverage']:.1f} / {r['percent_positive']:.1f}"
-             for r in rows.values()]
-    best = [f"{100 * r['best_coverage']:.1f} (±{100 * r['final_coverage_ci95']:.1f})" for r in rows.values()]
-    return (head + f"| {policy} | " + " | ".join(cells) + " |\n"
-            + "| best coverage (95% CI of final) | " + " | ".join(best) + " |\n")
+def label(spec: str) -> str:
+    return LABELS.get(spec, spec)
 
 
-def main(argv=None) -> None:
+def short_names(specs: list[str]) -> dict[str, str]:
+    """File-name stems of the policies: the shipped names, else the checkpoint's file name, with
+    its folder when two share one (every run writes checkpoint.pt)."""
+    stems = {s: s if s in NAMED else Path(s).stem for s in specs}
+    clash = {v for v in stems.values() if list(stems.values()).count(v) > 1}
+    names = {s: f"{Path(s).parent.name}-{v}" if v in clash else v for s, v in stems.items()}
+    return {s: n if list(names.values()).count(n) == 1 else f"{n}-{k}" for k, (s, n) in enumerate(names.items())}
+
+
+def markdown(table: dict, episodes: int) -> str:
+    """table: policy -> category -> summary. The paper's Table 1 layout, then best coverage and CI."""
+    categories = list(next(iter(table.values())))
+    head = "| policy | " + " | ".join(categories) + " |\n|---|" + "---|" * len(categories) + "\n"
+    first = next(iter(table.values()))
+    start = " | ".join(f"{100 * first[c]['initial_coverage']:.1f}" for c in categories)
+    lines = [f"Final / delta coverage / percent positive, %; {episodes} hard test tasks per category.\n",
+             head + f"| initial coverage | {start} |"]
+    for spec, rows in table.items():
+        lines.append(f"| {label(spec)} | " + " | ".join(
+            f"{100 * r['final_coverage']:.1f} / {100 * r['delta_coverage']:.1f} / {r['percent_positive']:.1f}"
+            for r in rows.values()) + " |")
+    lines.append("\nMean best coverage over the episode, % (95% confidence interval of the mean final coverage).\n")
+    lines.append(head.rstrip("\n"))
+    for spec, rows in table.items():
+        lines.append(f"| {label(spec)} | " + " | ".join(
+            f"{100 * r['best_coverage']:.1f} "
+            + ("(n/a)" if r["final_coverage_ci95"] is None else f"(±{100 * r['final_coverage_ci95']:.1f})")
+            for r in rows.values()) + " |")
+    specs = list(table)
+    if len(specs) > 1 and all("per_episode" in r for rows in table.values() for r in rows.values()):
+        lines.append("\nPaired over the same tasks, each policy against the one above it: mean difference of the "
+                     "final coverage, points (95% interval; tasks where it ended higher).\n")
+        lines.append(head.replace("| policy |", "| pair |").rstrip("\n"))
+        for above, below in zip(specs, specs[1:]):
+            cells = []
+            for c in categories:
+                d = 100 * (np.array(table[below][c]["per_episode"]["final"])
+                           - np.array(table[above][c]["per_episode"]["final"]))
+                ci = f" ±{1.96 * d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else ""
+                cells.append(f"{d.mean():+.1f}{ci} ({int((d > 0).sum())}/{len(d)})")
+            lines.append(f"| {label(below)} − {label(above)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_image(image: np.ndarray, path: Path) -> Path:
+    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        raise RuntimeError(f"OpenCV could not write {path}")
+    return path
+
+
+def save_pictures(pictures: dict, category: str, out_dir: Path, policies: dict, mp4: bool) -> list[Path]:
+    """pictures: policy spec -> task -> steps (see `evaluate`); policies: spec -> policy. Writes
+    one strip per task (a row per policy), one probability figure per policy and task (its first
+    step) and, with `mp4`, a video per policy and task; returns the paths."""
+    from policy import figures
+    from taichi_cloth.env import write_video
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names, written = short_names(list(pictures)), []
+    for t in sorted({t for per_task in pictures.values() for t in per_task}):
+        box = figures.cloth_box([s["frame"] for per_task in pictures.values() for s in per_task[t]])
+        strips = [figures.episode_strip(per_task[t], f"{label(spec)}: {category} test task {t}", box)
+                  for spec, per_task in pictures.items()]
+        written.append(write_image(figures.stack_rows(strips), out_dir / f"{category}-task{t}.png"))
+        for spec, per_task in pictures.items():
+            policy, steps = policies[spec], per_task[t]
+            if len(steps) > 1:
+                first = steps[0]
+                views = policy.maps.views(first["images"], first["mask"])
+                figure = figures.probability_figure(
+                    policy.maps, first["images"][0], views, policy.probabilities(views)[0], first["index"],
+                    first["world"], f"{label(spec)}, {category} task {t}, step 0: {policy.distribution}")
+                written.append(write_image(figure, out_dir / f"{category}-task{t}-{names[spec]}-probabilities.png"))
+            if mp4:
+                frames = figures.episode_panels(steps, box, 2 * figures.FRAME_SIZE)
+                # the end state is shown twice as long as the steps
+                written.append(write_video(frames + frames[-1:], out_dir / f"{category}-task{t}-{names[spec]}.mp4",
+                                           fps=1.0))
+    return written
+
+
+# ---------------------------------------------------------------------------------- main
+
+def parse_args(argv=None) -> argparse.Namespace:
+    from taichi_cloth.garments import CATEGORIES
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", default="clothppo",
+                        help=f"comma separated: checkpoint paths or {', '.join(NAMED)} (default clothppo)")
+    parser.add_argument("--categories", default=None,
+                        help=f"comma separated (default the five: {','.join(CATEGORY_ORDER)}, or the --tasks file's)")
+    parser.add_argument("--episodes", type=int, default=50, help="test tasks per category (the first ones)")
+    parser.add_argument("--tasks", default=None, help="a task file, or a folder of <category>-test.npz (default assets/tasks)")
+    parser.add_argument("--num-envs", type=int, default=4, help="environments simulated together")
+    parser.add_argument("--max-steps", type=int, default=10, help="steps per episode (the paper: 10)")
+    parser.add_argument("--preset", default=None, help="action space of the table and the random policy (default: the first checkpoint's)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
+    parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"], help="Taichi backend of the simulator")
+    parser.add_argument("--device", default="cpu", help="torch device of the networks: cpu or cuda")
+    parser.add_argument("--json", default=None, help="write the results, per episode too, to this file")
+    parser.add_argument("--markdown", default=None, help="write the tables to this Markdown file")
+    parser.add_argument("--visualise", default="", help="comma separated task indices to draw (episode strips, probability maps)")
+    parser.add_argument("--mp4", action="store_true", help="with --visualise: an MP4 of every drawn episode")
+    parser.add_argument("--out", default="outputs/eval", help="folder of the pictures and videos")
+    args = parser.parse_args(argv)
+    for name in ("episodes", "num_envs", "max_steps"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    try:
+        args.draw = [int(t) for t in args.visualise.split(",") if t.strip()]
+    except ValueError:
+        raise SystemExit(f"--visualise takes task indices like 0,3,7, got {args.visualise!r}")
+    if any(t < 0 or t >= args.episodes for t in args.draw):
+        raise SystemExit(f"--visualise {args.visualise}: task indices must be among the {args.episodes} "
+                         f"evaluated (0-{args.episodes - 1})")
+    if args.mp4 and not args.draw:
+        raise SystemExit("--mp4 records the episodes --visualise names: pass --visualise too, e.g. --visualise 0")
+    args.categories = [c for c in (args.categories or "").split(",") if c] or None
+    unknown = [c for c in args.categories or [] if c not in CATEGORIES]
+    if unknown:
+        raise SystemExit(f"unknown categories {unknown}; choose from {list(CATEGORIES)}")
+    args.policies = [p for p in args.policy.split(",") if p]
+    if not args.policies:
+        raise SystemExit(f"--policy needs at least one policy, got {args.policy!r}")
+    if len(set(args.policies)) != len(args.policies):
+        raise SystemExit(f"--policy lists a policy twice: {args.policy!r}")
+    try:
+        torch.device(args.device)
+    except RuntimeError as e:
+        raise SystemExit(f"--device {args.device!r} is not a torch device ({e}); use cpu or cuda") from e
+    return args
+
+
+def main(argv=None) -> dict:
     from tqdm import tqdm
     from taichi_cloth.sim import init_taichi
-    from taichi_cloth.tasks import default_task_file
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy", required=True, help=f"a checkpoint path, or one of {', '.join(NAMED)}")
-    parser.add_argument("--categories", default=",".join(CATEGORY_ORDER), help="comma separated")
-    parser.add_argument("--episodes", type=int, default=50, help="test tasks per category")
-    parser.add_argument("--tasks", default=None, help="a folder of <category>-test.npz files (default assets/tasks)")
-    parser.add_argument("--num-envs", type=int, default=4, help="environments simulated together")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
-    parser.add_argument("--json", default=None, help="write the results here")
-    args = parser.parse_args(argv)
-    categories = [c for c in args.categories.split(",") if c]
-    unknown = [c for c in categories if c not in CATEGORY_ORDER]
-    if unknown:
-        raise SystemExit(f"unknown categories {unknown}; choose from {list(CATEGORY_ORDER)}")
-    init_taichi("cpu", offline_cache=True)
-    policy = load_policy(args.policy, args.seed)
-    rows, started = {}, time.perf_counter()
-    with tqdm(total=args.episodes * len(categories), unit="episode", desc=f"eval {policy.name}") as bar:
-        for category in categories:
-            path = Path(args.tasks) / f"{category}-test.npz" if args.tasks else default_task_file(category)
-            rows[category] = summarise(evaluate(policy, str(path), args.episodes, args.num_envs, progress=bar))
-    table = markdown(args.policy, rows)
-    print("final / delta coverage / percent positive (%)\n" + table)
-    out = {"policy": args.policy, "episodes": args.episodes, "wall_s": round(time.perf_counter() - started, 1),
-           "categories": rows}
-    print(json.dumps(out))
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+    args = parse_args(argv)
+    files = task_files(args.tasks, args.categories, args.episodes)
+    init_taichi(args.arch, offline_cache=True)
+    policies = dict(zip(args.policies, load_policies(args.policies, args.seed, args.preset, args.device)))
+    table, started = {}, time.perf_counter()
+    with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
+        for category, path in files.items():
+            pictures = {}
+            for spec, policy in policies.items():
+                bar.set_description(f"{spec} on {category}")
+                pictures[spec] = {t: [] for t in args.draw}
+                result = evaluate(policy, path, args.episodes, args.num_envs, args.max_steps, bar, pictures[spec])
+                table.setdefault(spec, {})[category] = summarise(result)
+            if args.draw:
+                for p in save_pictures(pictures, category, Path(args.out), policies, args.mp4):
+                    tqdm.write(f"wrote {p}")
+    text = markdown(table, args.episodes)
+    print(text)
+    out = {"policies": args.policies, "episodes": args.episodes, "max_steps": args.max_steps, "seed": args.seed,
+           "num_envs": args.num_envs, "tasks": {c: str(p) for c, p in files.items()},
+           "wall_s": round(time.perf_counter() - started, 1), "results": table}
+    for path, content in ((args.json, json.dumps(out, indent=1)), (args.markdown, text)):
+        if path:  # written whole or not at all
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            Path(path + ".tmp").write_text(content)
+            os.replace(path + ".tmp", path)
+    return out
 
 
 if __name__ == "__main__":

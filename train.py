@@ -324,11 +324,6 @@ class Run:
                 self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     # ------------------------------------------------------------------ shared pieces
-    def observe(self, obs: dict):
-        from policy.maps import observation_tensors
-        images, mask = observation_tensors(obs, self.device)
-        return images, mask, self.maps.views(images, mask)
-
     def allreduce_gradients(self, modules) -> None:
         if not self.distributed:
             return
@@ -339,36 +334,14 @@ class Run:
                     p.grad /= self.world
 
     def play_round(self, choose) -> list[dict]:
-        """Every environment plays one episode of a random training task. `choose(views, alive)`
-        returns flat action indices (B,) and extras for the record; environments without a valid
-        action end (terminated) and are not asked again."""
-        B = self.args.num_envs
-        tasks = self.rng.integers(len(self.envs.tasks), size=B)
-        obs, infos = self.envs.reset(options={"task_index": tasks})
-        alive = np.ones(B, dtype=bool)
-        records = []
-        while True:
-            images, mask, views = self.observe(obs)
-            stuck = alive & ~views.flat_valid.any(dim=1).cpu().numpy()
-            if stuck.any() and records:
-                records[-1]["terminated"] |= stuck & records[-1]["acting"]
-            alive &= ~stuck
-            if not alive.any():
-                break
-            index, extra = choose(views, alive)
-            world = np.zeros((B, 4))
-            world[alive] = self.maps.decode(index[alive], views.select(alive))
-            before, coverage_before = self.envs.positions(), infos["coverage"].copy()
-            obs, reward, terminated, truncated, infos = self.envs.step(world)
-            ended = (terminated | truncated) & alive
-            records.append({"images": images, "mask": mask, "index": index, "acting": alive.copy(),
-                            "reward": reward, "scaled_reward": self.reward_std.scale(reward, alive, ended),
-                            "terminated": terminated & alive, "truncated": truncated & alive,
-                            "coverage_before": coverage_before, "coverage": infos["coverage"],
-                            "initial_coverage": infos["initial_coverage"], "improved": infos["improved"],
-                            "before": before, "after": self.envs.positions(), **extra})
-            alive &= ~ended
-        self.last_obs = (images, mask, views)
+        """Every environment plays one episode of a random training task (policy.episodes);
+        each step's record gains its rewards divided by the running return scale (an episode that
+        ran out of valid actions ends its return there too)."""
+        from policy.episodes import play_episodes
+        tasks = self.rng.integers(len(self.envs.tasks), size=self.args.num_envs)
+        records, self.last_obs, _ = play_episodes(self.envs, self.maps, choose, tasks, device=self.device)
+        for r in records:
+            r["scaled_reward"] = self.reward_std.scale(r["reward"], r["acting"], r["terminated"] | r["truncated"])
         return records
 
     def count_steps(self, records: list[dict]) -> int:

@@ -216,8 +216,10 @@ class _Episodes:
                 "end_reason": self.end_reason[b]}
 
     # ------------------------------------------------------------------ pictures
-    def frames(self) -> np.ndarray:
-        """(B, S, S, 3) RGB frames at render_resolution with the last pick (dot) and place (arrow)."""
+    def frames(self, actions: np.ndarray | None = None) -> np.ndarray:
+        """(B, S, S, 3) RGB frames at render_resolution with a pick (dot) and place (arrow) drawn:
+        `actions` (B, 4), default the last ones; a row with a NaN draws nothing."""
+        actions = self.last_action if actions is None else np.asarray(actions, dtype=np.float64)
         if self._frame_renderer is None:
             self._frame_renderer = Renderer(self.garment.faces, self.garment.n_particles, self.batch,
                                             self.render_resolution, self.workspace,
@@ -225,8 +227,8 @@ class _Episodes:
         rgb = self._frame_renderer.render(self.sim.x)["rgb"].copy()
         camera = self._frame_renderer.camera
         for b in range(self.batch):
-            if np.isfinite(self.last_action[b]).all():
-                draw_action(rgb[b], camera, self.last_action[b])
+            if np.isfinite(actions[b]).all():
+                draw_action(rgb[b], camera, actions[b])
         return rgb
 
 
@@ -280,6 +282,14 @@ class _PublicViews:
     @property
     def sim(self) -> ClothSim:
         return self._episodes.sim
+
+    def frames(self, actions=None) -> np.ndarray:
+        """(B, S, S, 3) RGB pictures of the current state at `render_resolution`, whatever the
+        render mode, with `actions` (B, 4) drawn as pick (dot) and place (arrow); default the last
+        actions; a row with a NaN draws nothing."""
+        if actions is not None and np.shape(actions) != (self._episodes.batch, 4):
+            raise ValueError(f"actions must have shape ({self._episodes.batch}, 4), got {np.shape(actions)}")
+        return self._episodes.frames(actions)
 
 
 class ClothUnfoldEnv(_PublicViews, gym.Env):
@@ -464,30 +474,36 @@ class EpisodeRecorder:
         self.frames.append(np.asarray(self.env.render()))
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
         if not self.frames:
             raise ValueError("no frames captured: call capture() after reset() and after each step()")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in self.frames]
-        suffix = path.suffix.lower()
-        if suffix == ".mp4":
-            h, w = bgr[0].shape[:2]
-            writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-            if not writer.isOpened():
-                raise RuntimeError(f"OpenCV could not open an MP4 writer for {path}")
-            for f in bgr:
-                writer.write(f)
-            writer.release()
-        elif suffix == ".gif":
-            duration = int(math.ceil(1000 / self.fps))
-            animation = cv2.Animation()
-            animation.frames = bgr
-            animation.durations = [duration] * len(bgr)
-            if not cv2.imwriteanimation(str(path), animation):
-                raise RuntimeError(f"OpenCV could not write the GIF {path}")
-        else:
-            raise ValueError(f"unsupported video format {suffix!r}: use .mp4 or .gif")
-        return path
+        return write_video(self.frames, path, self.fps)
+
+
+def write_video(frames, path: str | Path, fps: float = 2.0) -> Path:
+    """Write RGB frames (each H x W x 3 uint8, all the same size) as an MP4 or GIF with OpenCV."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if len(frames) == 0:
+        raise ValueError(f"no frames to write to {path}")
+    if suffix not in (".mp4", ".gif"):
+        raise ValueError(f"unsupported video format {suffix!r}: use .mp4 or .gif")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bgr = [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR) for f in frames]
+    if suffix == ".mp4":
+        h, w = bgr[0].shape[:2]
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV could not open an MP4 writer for {path}")
+        for f in bgr:
+            writer.write(f)
+        writer.release()
+    else:
+        animation = cv2.Animation()
+        animation.frames = bgr
+        animation.durations = [int(math.ceil(1000 / fps))] * len(bgr)
+        if not cv2.imwriteanimation(str(path), animation):
+            raise RuntimeError(f"OpenCV could not write the GIF {path}")
+    return path
 
 
 def record_episode(env, policy, path: str | Path, seed: int | None = None, options: dict | None = None,

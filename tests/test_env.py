@@ -228,6 +228,14 @@ def test_render_and_record(env, tmp_path):
     assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8 and plain.shape == frame.shape
     row, col = env.unwrapped._episodes._frame_renderer.camera.world_to_pixel(action[0], action[1])
     assert frame[int(round(float(row))), int(round(float(col)))].tolist() == [40, 220, 255]  # the dot
+    # frames(actions) draws any action on the current state, whatever the render mode; NaN draws none
+    np.testing.assert_array_equal(env.unwrapped.frames()[0], frame)
+    undrawn = env.unwrapped.frames(np.full((1, 4), np.nan))[0]
+    assert undrawn[int(round(float(row))), int(round(float(col)))].tolist() != [40, 220, 255]
+    moved = env.unwrapped.frames(np.array([[0.3, 0.3, 0.4, 0.4]]))[0]
+    assert (moved != undrawn).any() and (moved == undrawn).mean() > 0.9
+    with pytest.raises(ValueError, match="shape"):
+        env.unwrapped.frames(np.zeros(4))
     for suffix in (".mp4", ".gif"):
         path = tmp_path / f"episode{suffix}"
         info = record_episode(env, lambda o, i: np.array([0.7, 0.7, 0.6, 0.6], np.float32), path,

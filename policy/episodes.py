@@ -1,0 +1,66 @@
+"""The episode loop of training and evaluation: B environments of one vector env each play one
+episode of a given task to its end, choosing actions on the spatial action maps.
+
+    records, last, initial = play_episodes(envs, maps, choose, task_index)
+
+`envs` is a ClothUnfoldVectorEnv made with autoreset_mode="Disabled", so an ended environment
+stays ended until the next call. An environment whose observation has no valid action (no cloth
+pixel far enough inside the image) ends there, with the end reason "no_valid_pick".
+"""
+import numpy as np
+import torch
+
+from policy.maps import ActionMaps, observation_tensors
+
+NO_VALID_PICK = "no_valid_pick"
+
+
+def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, device="cpu",
+                  before_step=None) -> tuple[list[dict], tuple, np.ndarray]:
+    """Every environment where `reset_mask` is set (default all) plays task `task_index[b]` to its
+    end; the others sit idle.
+
+    `choose(views, acting)` returns flat action indices (B,) (only the acting entries are used)
+    and a dict of extras for the step's record. `before_step(world, acting)` is called with the
+    decoded actions (metres, NaN where not acting) just before they are executed.
+
+    Returns one record per step (arrays over the B environments; `acting` says which took the
+    step), the last observation as (images, mask, views), and the initial coverages (B,).
+    """
+    B = envs.num_envs
+    acting = np.ones(B, dtype=bool) if reset_mask is None else np.asarray(reset_mask, dtype=bool).copy()
+    options = {"task_index": np.asarray(task_index)}
+    if reset_mask is not None:
+        options["reset_mask"] = acting.copy()
+    obs, infos = envs.reset(options=options)
+    initial = np.asarray(infos["coverage"], dtype=np.float64).copy()
+    records = []
+    while True:
+        images, mask = observation_tensors(obs, device)
+        views = maps.views(images, mask)
+        stuck = acting & ~views.flat_valid.any(dim=1).cpu().numpy()
+        if stuck.any() and records:
+            last = records[-1]
+            last["terminated"] = last["terminated"] | (stuck & last["acting"])
+            last["end_reason"] = np.where(stuck & last["acting"], NO_VALID_PICK, last["end_reason"])
+        acting &= ~stuck
+        if not acting.any():
+            break
+        index, extra = choose(views, acting)
+        index = torch.as_tensor(index).cpu()
+        world = np.full((B, 4), np.nan)
+        world[acting] = maps.decode(index[torch.as_tensor(acting)], views.select(acting))
+        if before_step is not None:
+            before_step(world, acting.copy())
+        before, coverage_before = envs.positions(), infos["coverage"].copy()
+        # an environment that is not acting but has not ended (no valid pick) gets a placeholder
+        # action; its results are not recorded
+        obs, reward, terminated, truncated, infos = envs.step(np.nan_to_num(world))
+        records.append({"images": images, "mask": mask, "index": index, "world": world,
+                        "acting": acting.copy(), "reward": reward, "terminated": terminated & acting,
+                        "truncated": truncated & acting, "coverage_before": coverage_before,
+                        "coverage": infos["coverage"], "initial_coverage": infos["initial_coverage"],
+                        "improved": infos["improved"], "end_reason": np.asarray(infos["end_reason"], dtype=object),
+                        "before": before, "after": envs.positions(), **extra})
+        acting &= ~(terminated | truncated)
+    return records, (images, mask, views), initial
