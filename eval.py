@@ -12,8 +12,9 @@ mean delta coverage (final - initial) / percent positive (share of actions that 
 coverage); then the mean best coverage over each episode and a 95% confidence interval of the mean
 final coverage. `--visualise` draws, for the tasks it names, a strip of the episode of every
 policy (pick dot, place arrow, coverage) and its first step's action probabilities; `--mp4` adds
-videos. The numbers do not depend on --num-envs, --categories, --visualise or the other tasks
-evaluated: the random policy draws every episode from its own seeded stream.
+videos. For one action space (--preset, or the first checkpoint's) the numbers do not depend on
+--num-envs, --categories, --episodes or --visualise: the random policy draws every task's episode
+from its own stream, seeded by (seed, task).
 """
 import argparse
 import json
@@ -38,7 +39,7 @@ RENDER_SIZE = 512  # episode pictures are rendered at this size, then cropped to
 def describe_space(policy) -> str:
     c = policy.maps.config
     return (f"{policy.resolution} px, {c.rotations} rotations x scales {','.join(f'{s:g}' for s in c.scales)}, "
-            f"place {c.place_pixels:g} px, margin {c.margin}")
+            f"place {c.place_pixels:g} px, margin {c.margin}{'' if c.adaptive else ', fixed zoom'}")
 
 
 class CheckpointPolicy:
@@ -146,12 +147,18 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
     else:
         first, policy = next(iter(loaded.items()))
         reference, source = RandomPolicy(policy.maps, policy.resolution, seed, policy.preset), f"checkpoint {first}"
+    def space(p):
+        return p.resolution, asdict(p.maps.config)
+
     for spec, policy in loaded.items():
-        if (policy.resolution, asdict(policy.maps.config)) != (reference.resolution, asdict(reference.maps.config)):
+        if space(policy) != space(reference):
+            fits = [name for name in PRESETS if space(RandomPolicy.of_preset(name)) == space(policy)]
+            fix = (f"or with --preset {fits[0]} and policies of that preset" if fits else
+                   "or with checkpoints of the same action space")
             raise SystemExit(
                 f"checkpoint {spec} (preset {policy.preset!r}: {describe_space(policy)}) has another action "
                 f"space than {source} ({describe_space(reference)}); one table compares policies on one "
-                f"action space: evaluate it on its own, or with --preset {policy.preset} and policies of that preset")
+                f"action space: evaluate it on its own, {fix}")
     return [reference if s == "random" else loaded[s] for s in specs]
 
 
@@ -159,7 +166,7 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
     """category -> test task file, each checked and holding at least `episodes` tasks. `tasks` is
     a folder of <category>-test.npz files (default assets/tasks/) or one task file, whose own
     category is used."""
-    from taichi_cloth.tasks import default_task_file, generate_command, load_tasks
+    from taichi_cloth.tasks import DEFAULT_DIR, default_task_file, generate_command, load_tasks
 
     def check(path: Path, category: str | None):
         try:
@@ -170,23 +177,28 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
             raise SystemExit(f"task file {path} holds {task_set.garment.category} tasks, not "
                              f"{','.join(categories)}: drop --categories, or give the {categories[0]} task file")
         if len(task_set) < episodes:
-            c = task_set.garment.category
-            raise SystemExit(f"{path} holds {len(task_set)} tasks, fewer than --episodes {episodes}: pass "
-                             f"--episodes {len(task_set)} or make more with: "
-                             f"{generate_command(c, 'test', str(path)).replace('--n 200', f'--n {episodes}')}")
+            meta = task_set.meta
+            bigger = path.with_name(f"{path.stem}-{episodes}.npz")
+            raise SystemExit(
+                f"{path} holds {len(task_set)} tasks, fewer than --episodes {episodes}: pass --episodes "
+                f"{len(task_set)}, or make a larger set with: python -m taichi_cloth.tasks --category "
+                f"{task_set.garment.category} --split {meta.get('split', 'test')} --n {episodes} --seed "
+                f"{meta.get('seed', 0)} --spacing {meta.get('spacing', 0.015):g} --out {bigger} and pass --tasks {bigger}")
         return task_set
 
     if tasks is not None and Path(tasks).is_file():
         if categories and len(categories) > 1:
             raise SystemExit(f"--tasks {tasks} is one task file (one category): pass one category or a folder")
-        return {check(Path(tasks), None).garment.category: Path(tasks)}
+        return {check(Path(tasks), categories[0] if categories else None).garment.category: Path(tasks)}
     if tasks is not None and not Path(tasks).is_dir():
         raise SystemExit(f"--tasks {tasks}: no such task file or folder")
     files = {}
     for c in categories or list(CATEGORY_ORDER):
         files[c] = Path(tasks) / f"{c}-test.npz" if tasks else default_task_file(c)
         if not files[c].is_file():
-            raise SystemExit(f"no {c} test tasks: {files[c]} not found; make them with: "
+            shipped = Path(files[c]).parent.resolve() == DEFAULT_DIR.resolve() and c in CATEGORY_ORDER
+            restore = f"restore the shipped file (git checkout -- {files[c]}) or " if shipped else ""
+            raise SystemExit(f"no {c} test tasks: {files[c]} not found; {restore}make them with: "
                              f"{generate_command(c, 'test', str(files[c]))}, or pick categories with --categories")
         check(files[c], c)  # another category's file under this name is a clear error
     return files
@@ -234,7 +246,7 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
         records, _, initial = play_episodes(envs, policy.maps, choose, task, reset_mask=np.arange(B) < n,
                                             before_step=draw if drawn else None)
         final, best, steps = initial.copy(), initial.copy(), np.zeros(B, dtype=int)
-        reason = np.full(B, NO_VALID_PICK, dtype=object)
+        reason = np.full(B, NO_VALID_PICK, dtype=object)  # stays so for an episode with no valid first pick
         for r in records:
             a = r["acting"]
             final = np.where(a, r["coverage"], final)
@@ -285,7 +297,7 @@ def short_names(specs: list[str]) -> dict[str, str]:
     its folder when two share one (every run writes checkpoint.pt)."""
     stems = {s: s if s in NAMED else Path(s).stem for s in specs}
     clash = {v for v in stems.values() if list(stems.values()).count(v) > 1}
-    names = {s: f"{Path(s).parent.name}-{v}" if v in clash else v for s, v in stems.items()}
+    names = {s: f"{Path(s).parent.name}-{v}" if v in clash and Path(s).parent.name else v for s, v in stems.items()}
     return {s: n if list(names.values()).count(n) == 1 else f"{n}-{k}" for k, (s, n) in enumerate(names.items())}
 
 
@@ -301,12 +313,13 @@ def markdown(table: dict, episodes: int) -> str:
         lines.append(f"| {label(spec)} | " + " | ".join(
             f"{100 * r['final_coverage']:.1f} / {100 * r['delta_coverage']:.1f} / {r['percent_positive']:.1f}"
             for r in rows.values()) + " |")
-    lines.append("\nMean best coverage over the episode, % (95% confidence interval of the mean final coverage).\n")
+    lines.append("\nMean best coverage over the episode, and the 95% confidence interval of the mean final "
+                 "coverage, %.\n")
     lines.append(head.rstrip("\n"))
     for spec, rows in table.items():
         lines.append(f"| {label(spec)} | " + " | ".join(
-            f"{100 * r['best_coverage']:.1f} "
-            + ("(n/a)" if r["final_coverage_ci95"] is None else f"(±{100 * r['final_coverage_ci95']:.1f})")
+            f"best {100 * r['best_coverage']:.1f}, final "
+            + ("±n/a" if r["final_coverage_ci95"] is None else f"±{100 * r['final_coverage_ci95']:.1f}")
             for r in rows.values()) + " |")
     specs = list(table)
     if len(specs) > 1 and all("per_episode" in r for rows in table.values() for r in rows.values()):
@@ -340,7 +353,7 @@ def save_pictures(pictures: dict, category: str, out_dir: Path, policies: dict, 
     names, written = short_names(list(pictures)), []
     for t in sorted({t for per_task in pictures.values() for t in per_task}):
         box = figures.cloth_box([s["frame"] for per_task in pictures.values() for s in per_task[t]])
-        strips = [figures.episode_strip(per_task[t], f"{label(spec)}: {category} test task {t}", box)
+        strips = [figures.episode_strip(per_task[t], f"{label(spec)}: {category} task {t}", box)
                   for spec, per_task in pictures.items()]
         written.append(write_image(figures.stack_rows(strips), out_dir / f"{category}-task{t}.png"))
         for spec, per_task in pictures.items():

@@ -9,6 +9,7 @@ pixel far enough inside the image) ends there, with the end reason "no_valid_pic
 """
 import numpy as np
 import torch
+from gymnasium.vector import AutoresetMode
 
 from policy.maps import ActionMaps, observation_tensors
 
@@ -18,7 +19,8 @@ NO_VALID_PICK = "no_valid_pick"
 def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, device="cpu",
                   before_step=None) -> tuple[list[dict], tuple, np.ndarray]:
     """Every environment where `reset_mask` is set (default all) plays task `task_index[b]` to its
-    end; the others sit idle.
+    end; the others take no recorded step (one whose last episode ended without a valid pick is
+    still live in the vector env and gets placeholder actions).
 
     `choose(views, acting)` returns flat action indices (B,) (only the acting entries are used)
     and a dict of extras for the step's record. `before_step(world, acting)` is called with the
@@ -28,6 +30,8 @@ def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, d
     step), the last observation as (images, mask, views), and the initial coverages (B,).
     """
     B = envs.num_envs
+    if envs.metadata.get("autoreset_mode") != AutoresetMode.DISABLED:
+        raise ValueError("play_episodes needs a ClothUnfoldVectorEnv made with autoreset_mode=\"Disabled\"")
     acting = np.ones(B, dtype=bool) if reset_mask is None else np.asarray(reset_mask, dtype=bool).copy()
     options = {"task_index": np.asarray(task_index)}
     if reset_mask is not None:

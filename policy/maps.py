@@ -258,4 +258,3 @@ class SpatialActions(gym.Wrapper):
         if not (terminated or truncated) and not obs["action_mask"].any():
             terminated, info["end_reason"] = True, "no_valid_pick"
         return obs, reward, terminated, truncated, info
-

@@ -45,7 +45,7 @@ def test_markdown_table_layout():
     assert "| policy | shirt | pants |" in lines and "| initial coverage | 25.0 | 25.0 |" in lines
     assert "| random (masked uniform) | 50.0 / 25.0 / 60.0 | 50.0 / 25.0 / 60.0 |" in lines
     assert "| runs/x.pt | 60.0 / 25.0 / 60.0 | 50.0 / 25.0 / 60.0 |" in lines
-    assert "| random (masked uniform) | 55.0 (±3.1) | 55.0 (±3.1) |" in lines
+    assert "| random (masked uniform) | best 55.0, final ±3.1 | best 55.0, final ±3.1 |" in lines
 
 
 def test_paired_differences_exact():
@@ -106,6 +106,17 @@ def test_an_environment_without_valid_actions_ends_with_its_reason(towel):
     assert records[0]["terminated"][1] and records[0]["end_reason"][1] == NO_VALID_PICK
     assert all(r["acting"][0] for r in records) and records[-1]["truncated"][0]
     np.testing.assert_allclose(initial, load_tasks(towel).initial_coverage[:2], rtol=1e-6)
+    # in the evaluation: its end reason, and its pictures end where its episode ended
+    policy.maps = LosesPicks(policy.maps.config, policy.resolution)
+    pictures = {1: []}
+    result = evaluation.evaluate(policy, str(towel), episodes=2, num_envs=2, max_steps=3, pictures=pictures)
+    assert result["end_reason"] == ["max_steps", NO_VALID_PICK] and list(result["steps"]) == [3, 1]
+    assert len(pictures[1]) == 2 and pictures[1][-1]["coverage"] == result["final"][1]
+    single = ClothUnfoldEnv(category=None, tasks=towel, resolution=policy.resolution,
+                            render_resolution=evaluation.RENDER_SIZE)
+    single.reset(options={"task_index": 1})
+    single.step(pictures[1][0]["world"])  # the end picture is the state after that step, not later
+    np.testing.assert_array_equal(pictures[1][-1]["frame"], single.frames(np.full((1, 4), np.nan))[0])
 
 
 def test_evaluation_equals_a_hand_written_single_env_loop(towel):
@@ -217,18 +228,23 @@ def test_bad_arguments(towel, tmp_path):
     fails(["--visualise", "a"], "task indices")
     fails(["--tasks", str(tmp_path / "nowhere")], "no such task file or folder")
     # a task file for another garment
-    fails(["--tasks", str(towel), "--categories", "shirt"], "holds towel tasks, not shirt")
+    fails(["--tasks", str(towel), "--categories", "shirt"], "holds towel tasks, but category .shirt. was asked for")
     fails(["--categories", "towel"], "no towel test tasks.*taichi_cloth.tasks --category towel")
     shutil.copy(default_task_file("pants"), tmp_path / "shirt-test.npz")
     fails(["--tasks", str(tmp_path), "--categories", "shirt", "--policy", "random"], "pants")
     fails(["--tasks", str(tmp_path), "--categories", "dress"], "no dress test tasks")
     # checkpoints of another action space (preset), resume files, damaged weights, missing files
-    paper = edited_checkpoint(tmp_path, "paper.pt", preset="paper", maps={"rotations": 16})
+    paper = edited_checkpoint(tmp_path, "paper.pt", preset="paper", config={"resolution": 128}, maps={
+        "rotations": 16, "scales": [1.0, 1.5, 2.0, 2.5, 3.0], "place_pixels": 10.0, "margin": 16})
     with pytest.raises(SystemExit, match="preset 'paper'.*16 rotations.*another action space.*--preset paper"):
         evaluation.load_policies(["clothppo", paper])
+    odd = edited_checkpoint(tmp_path, "odd.pt", maps={"rotations": 12})
+    with pytest.raises(SystemExit, match="12 rotations.*checkpoints of the same action space"):
+        evaluation.load_policies(["clothppo", odd])
     with pytest.raises(SystemExit, match="another action space than the 'paper' preset"):
         evaluation.load_policies(["clothppo"], preset="paper")
-    assert evaluation.load_policies([paper, "random"])[1].maps.config.rotations == 16  # random follows
+    random = evaluation.load_policies([paper, "random"])[1]  # random follows the first checkpoint
+    assert random.maps.config.rotations == 16 and random.resolution == 128
     with pytest.raises(SystemExit, match="unknown preset"):
         evaluation.load_policies(["random"], preset="huge")
     with pytest.raises(SystemExit, match="resume file"):
@@ -255,7 +271,7 @@ def test_one_episode_has_no_interval():
     row = evaluation.summarise(result)
     assert row["final_coverage_ci95"] is None and "null" in json.dumps(row)
     assert "50.0 / 30.0 / 50.0" in evaluation.markdown({"random": {"shirt": row}}, 1)
-    assert "60.0 (n/a)" in evaluation.markdown({"random": {"shirt": row}}, 1)
+    assert "best 60.0, final ±n/a" in evaluation.markdown({"random": {"shirt": row}}, 1)
 
 
 @pytest.mark.parametrize("name", ["pretrained", "ppo-scratch", "clothppo"])
