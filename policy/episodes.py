@@ -19,8 +19,8 @@ NO_VALID_PICK = "no_valid_pick"
 def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, device="cpu",
                   before_step=None) -> tuple[list[dict], tuple, np.ndarray]:
     """Every environment where `reset_mask` is set (default all) plays task `task_index[b]` to its
-    end; the others take no recorded step (one whose last episode ended without a valid pick is
-    still live in the vector env and gets placeholder actions).
+    end; the others sit idle. An environment left without a valid action is ended in the vector
+    env too (`end_episodes`), so it takes no further steps.
 
     `choose(views, acting)` returns flat action indices (B,) (only the acting entries are used)
     and a dict of extras for the step's record. `before_step(world, acting)` is called with the
@@ -43,10 +43,12 @@ def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, d
         images, mask = observation_tensors(obs, device)
         views = maps.views(images, mask)
         stuck = acting & ~views.flat_valid.any(dim=1).cpu().numpy()
-        if stuck.any() and records:
-            last = records[-1]
-            last["terminated"] = last["terminated"] | (stuck & last["acting"])
-            last["end_reason"] = np.where(stuck & last["acting"], NO_VALID_PICK, last["end_reason"])
+        if stuck.any():
+            envs.end_episodes(stuck, NO_VALID_PICK)
+            if records:
+                last = records[-1]
+                last["terminated"] = last["terminated"] | (stuck & last["acting"])
+                last["end_reason"] = np.where(stuck & last["acting"], NO_VALID_PICK, last["end_reason"])
         acting &= ~stuck
         if not acting.any():
             break
@@ -57,9 +59,7 @@ def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, d
         if before_step is not None:
             before_step(world, acting.copy())
         before, coverage_before = envs.positions(), infos["coverage"].copy()
-        # an environment that is not acting but has not ended (no valid pick) gets a placeholder
-        # action; its results are not recorded
-        obs, reward, terminated, truncated, infos = envs.step(np.nan_to_num(world))
+        obs, reward, terminated, truncated, infos = envs.step(np.nan_to_num(world))  # ended rows are ignored
         records.append({"images": images, "mask": mask, "index": index, "world": world,
                         "acting": acting.copy(), "reward": reward, "terminated": terminated & acting,
                         "truncated": truncated & acting, "coverage_before": coverage_before,

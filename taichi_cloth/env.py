@@ -421,6 +421,19 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
         self._started = True
         return self._episodes.observations(), self._infos(None, mask)
 
+    def end_episodes(self, mask, reason: str) -> None:
+        """End the running episodes where `mask` (B,) is set, from outside (e.g. when the policy has
+        no valid action left): they take no further steps and keep `reason` as their end reason; with
+        NEXT_STEP autoreset they reset on the next step, with "Disabled" they wait for reset()."""
+        mask = np.asarray(mask)
+        if mask.dtype != bool or mask.shape != (self.num_envs,):
+            raise ValueError(f"mask must be a bool array of shape ({self.num_envs},), got {mask.dtype} {mask.shape}")
+        if not isinstance(reason, str) or not reason:
+            raise ValueError(f"reason must be a non-empty string, got {reason!r}")
+        running = mask & ~self._episodes.ended
+        self._episodes.ended[running] = True
+        self._episodes.end_reason[running] = reason
+
     def _draw_tasks(self, envs: np.ndarray) -> np.ndarray:
         n = len(self._episodes.tasks)
         return np.array([int(self._rngs[b].integers(n)) if envs[b] else 0 for b in range(self.num_envs)])

@@ -207,6 +207,26 @@ def test_vector_env_without_autoreset_waits_for_reset(tasks):
         ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, autoreset_mode="SameStep")
 
 
+def test_vector_env_ends_episodes_from_outside(tasks):
+    envs = ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, resolution=RES, max_steps=3,
+                                autoreset_mode="Disabled")
+    envs.reset(options={"task_index": [0, 1]})
+    envs.end_episodes(np.array([False, True]), "no_valid_pick")
+    before = envs.positions().copy()
+    obs, reward, terminated, truncated, infos = envs.step(np.stack([pick_on(x, 0) for x in before]))
+    np.testing.assert_array_equal(envs.positions()[1], before[1])  # the ended one took no step
+    assert infos["_grasped"].tolist() == [True, False] and reward[1] == 0 and not truncated[1]
+    assert not (envs.positions()[0] == before[0]).all()
+    for bad, match in (((np.array([1, 0]), "x"), "bool array"), ((np.array([True, False]), ""), "non-empty")):
+        with pytest.raises(ValueError, match=match):
+            envs.end_episodes(*bad)
+    auto = ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, resolution=RES, max_steps=3)
+    auto.reset(seed=0)
+    auto.end_episodes(np.array([True, False]), "stopped")
+    obs, reward, terminated, truncated, infos = auto.step(np.stack([pick_on(x, 0) for x in auto.positions()]))
+    assert infos["step"][0] == 0 and infos["step"][1] == 1  # NEXT_STEP: the ended one was reset
+
+
 def test_make_and_make_vec(tasks, tmp_path):
     path = tmp_path / "towel.npz"
     tasks.save(path)
