@@ -230,18 +230,13 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
             return index, {}
 
         drawn = {b: pictures[int(task[b])] for b in range(n) if int(task[b]) in pictures}
-        finished = set()
 
         def draw(world, acting):
-            """Before each step: the state and action of every drawn episode still going, and
-            the end state of one that has just ended (before any placeholder step moves it)."""
+            """Before each step: the state and action of every drawn episode still going."""
             frames = envs.frames(world)
             for b, steps in drawn.items():
                 if acting[b]:
                     steps.append({"frame": frames[b], "world": world[b]})
-                elif b not in finished:
-                    steps.append({"frame": frames[b]})
-                    finished.add(b)
 
         records, _, initial = play_episodes(envs, policy.maps, choose, task, reset_mask=np.arange(B) < n,
                                             before_step=draw if drawn else None)
@@ -255,11 +250,10 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
             reason = np.where(a & (r["terminated"] | r["truncated"]), r["end_reason"], reason)
             improved += int(r["improved"][a].sum())
             actions += int(a.sum())
-        if drawn:
+        if drawn:  # an ended episode takes no more steps: this is the state it ended in
             frames = envs.frames(np.full((B, 4), np.nan))
         for b, pics in drawn.items():
-            if b not in finished:
-                pics.append({"frame": frames[b]})
+            pics.append({"frame": frames[b]})
             for picture, r in zip(pics, [r for r in records if r["acting"][b]]):
                 picture.update(coverage=float(r["coverage_before"][b]), index=int(r["index"][b]),
                                images=r["images"][b:b + 1], mask=r["mask"][b:b + 1])
