@@ -55,9 +55,8 @@ class CheckpointPolicy:
                              f"checkpoint.pt beside it")
         self.preset = ckpt["preset"]
         self.resolution = int(ckpt["config"]["resolution"])
-        maps = ckpt["maps"]
-        self.maps = ActionMaps(ActionMapConfig(maps["rotations"], tuple(maps["scales"]), maps["place_pixels"],
-                                               maps["margin"], maps["adaptive"]), self.resolution)
+        self.maps = ActionMaps(ActionMapConfig(**{**ckpt["maps"], "scales": tuple(ckpt["maps"]["scales"])}),
+                               self.resolution)
         self.unet = UNet(UNetConfig(**ckpt["unet"])).to(device).eval()
         try:
             self.unet.load_state_dict(ckpt["actor"])
@@ -72,9 +71,9 @@ class CheckpointPolicy:
         """A new evaluation starts (nothing to reset: the policy is deterministic)."""
 
     def scores(self, views) -> torch.Tensor:
+        from train import action_scores
         with torch.no_grad():
-            out = self.unet(views.images.flatten(0, 2).to(self.device))
-        return out.reshape(len(views.images), -1).cpu()
+            return action_scores(self.unet, views.images.to(self.device)).cpu()
 
     def act(self, views, tasks=None) -> torch.Tensor:
         from policy.sampling import MaskedCategorical
@@ -147,6 +146,7 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
     else:
         first, policy = next(iter(loaded.items()))
         reference, source = RandomPolicy(policy.maps, policy.resolution, seed, policy.preset), f"checkpoint {first}"
+
     def space(p):
         return p.resolution, asdict(p.maps.config)
 
@@ -173,9 +173,6 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
             task_set = load_tasks(path, category)
         except (ValueError, FileNotFoundError) as e:
             raise SystemExit(str(e)) from e
-        if categories and task_set.garment.category not in categories:
-            raise SystemExit(f"task file {path} holds {task_set.garment.category} tasks, not "
-                             f"{','.join(categories)}: drop --categories, or give the {categories[0]} task file")
         if len(task_set) < episodes:
             meta = task_set.meta
             bigger = path.with_name(f"{path.stem}-{episodes}.npz")
@@ -196,7 +193,7 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
     for c in categories or list(CATEGORY_ORDER):
         files[c] = Path(tasks) / f"{c}-test.npz" if tasks else default_task_file(c)
         if not files[c].is_file():
-            shipped = Path(files[c]).parent.resolve() == DEFAULT_DIR.resolve() and c in CATEGORY_ORDER
+            shipped = files[c].parent.resolve() == DEFAULT_DIR.resolve() and c in CATEGORY_ORDER
             restore = f"restore the shipped file (git checkout -- {files[c]}) or " if shipped else ""
             raise SystemExit(f"no {c} test tasks: {files[c]} not found; {restore}make them with: "
                              f"{generate_command(c, 'test', str(files[c]))}, or pick categories with --categories")
@@ -267,16 +264,20 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
     return {**result, "end_reason": [str(r) for r in out["end_reason"]], "improved": improved, "actions": actions}
 
 
+def ci95(values: np.ndarray) -> float | None:
+    """Half-width of the normal 95% confidence interval of the mean (None for one value)."""
+    return float(1.96 * values.std(ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
+
+
 def summarise(result: dict) -> dict:
     final = result["final"]
-    half_width = 1.96 * final.std(ddof=1) / math.sqrt(len(final)) if len(final) > 1 else None
     per_episode = {k: [round(float(v), 5) for v in result[k]] for k in ("initial", "final", "best")}
     for key in ("task", "steps", "end_reason"):
         if key in result:
             per_episode[key] = [v if isinstance(v, str) else int(v) for v in result[key]]
     return {"episodes": len(final), "initial_coverage": float(result["initial"].mean()),
             "final_coverage": float(final.mean()),
-            "final_coverage_ci95": None if half_width is None else float(half_width),
+            "final_coverage_ci95": ci95(final),
             "delta_coverage": float((final - result["initial"]).mean()),
             "percent_positive": 100.0 * result["improved"] / max(result["actions"], 1),
             "best_coverage": float(result["best"].mean()), "per_episode": per_episode}
@@ -297,9 +298,9 @@ def short_names(specs: list[str]) -> dict[str, str]:
 
 def markdown(table: dict, episodes: int) -> str:
     """table: policy -> category -> summary. The paper's Table 1 layout, then best coverage and CI."""
-    categories = list(next(iter(table.values())))
-    head = "| policy | " + " | ".join(categories) + " |\n|---|" + "---|" * len(categories) + "\n"
     first = next(iter(table.values()))
+    categories = list(first)
+    head = "| policy | " + " | ".join(categories) + " |\n|---|" + "---|" * len(categories) + "\n"
     start = " | ".join(f"{100 * first[c]['initial_coverage']:.1f}" for c in categories)
     lines = [f"Final / delta coverage / percent positive, %; {episodes} hard test tasks per category.\n",
              head + f"| initial coverage | {start} |"]
@@ -325,7 +326,7 @@ def markdown(table: dict, episodes: int) -> str:
             for c in categories:
                 d = 100 * (np.array(table[below][c]["per_episode"]["final"])
                            - np.array(table[above][c]["per_episode"]["final"]))
-                ci = f" ±{1.96 * d.std(ddof=1) / math.sqrt(len(d)):.1f}" if len(d) > 1 else ""
+                ci = "" if len(d) < 2 else f" ±{ci95(d):.1f}"
                 cells.append(f"{d.mean():+.1f}{ci} ({int((d > 0).sum())}/{len(d)})")
             lines.append(f"| {label(below)} − {label(above)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -149,9 +149,7 @@ class Critic(nn.Module):
         self.unet, self.head = unet, nn.Linear(n_actions, 1)
 
     def forward(self, views: torch.Tensor) -> torch.Tensor:  # (B, R, S, C, H, W) -> (B,)
-        B = views.shape[0]
-        maps = self.unet(views.flatten(0, 2)).reshape(B, -1)
-        return self.head(torch.tanh(maps))[:, 0]
+        return self.head(torch.tanh(action_scores(self.unet, views)))[:, 0]
 
 
 def action_scores(unet: nn.Module, views: torch.Tensor) -> torch.Tensor:
@@ -383,21 +381,20 @@ class Run:
 
     def log_images(self, record: dict, x: int) -> None:
         """The first environment's observation with the chosen action, and its score maps."""
+        from policy.sampling import MaskedCategorical
         from taichi_cloth.env import draw_action
+        if not record["acting"][0]:
+            return
         images, mask = record["images"][:1], record["mask"][:1]
         views = self.maps.views(images, mask)
         with torch.no_grad():
-            scores = action_scores(self.actor, views.images).reshape(self.maps.shape)
-        if not record["acting"][0]:
-            return
+            scores = action_scores(self.actor, views.images)
         index = record["index"][:1]
         world = self.maps.decode(index, views)[0]
         rgb = (images[0, :3].permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8).copy()
         draw_action(rgb, self.maps.camera, world)
         self.writer.add_image("observation/action", rgb, x, dataformats="HWC")
-        valid = views.valid[0]
-        logits = torch.where(valid, scores * self.args.logit_scale, torch.finfo(scores.dtype).min)
-        probs = torch.softmax(logits.flatten(), 0).reshape(self.maps.shape)
+        probs = MaskedCategorical(scores * self.args.logit_scale, views.flat_valid).probs.reshape(self.maps.shape)
         tiles = probs / probs.max().clamp(min=1e-12)
         grid = torch.cat([torch.cat(list(tiles[r]), dim=1) for r in range(tiles.shape[0])], dim=0)
         self.writer.add_image("observation/action_probability", grid[None].cpu(), x)

@@ -23,7 +23,7 @@ sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != 
 
 from policy.sampling import MaskedCategorical
 from policy.unet import UNet, UNetConfig, n_parameters
-from train import PRESETS, action_maps
+from train import PRESETS, action_maps, action_scores
 
 
 def best_of(n: int, fn) -> float:
@@ -53,8 +53,7 @@ def bench(preset: str, batch: int, device: str) -> dict:
 
     def forward_backward():
         views = maps.views(images, mask)
-        scores = unet(views.images.flatten(0, 2)).reshape(batch, -1)
-        dist = MaskedCategorical(scores, views.flat_valid)
+        dist = MaskedCategorical(action_scores(unet, views.images), views.flat_valid)
         dist.log_prob(dist.argmax()).sum().backward()
 
     forward()

@@ -38,6 +38,7 @@ def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, d
         options["reset_mask"] = acting.copy()
     obs, infos = envs.reset(options=options)
     initial = np.asarray(infos["coverage"], dtype=np.float64).copy()
+    positions = envs.positions()  # nothing moves between steps: one read per step serves both ends
     records = []
     while True:
         images, mask = observation_tensors(obs, device)
@@ -58,13 +59,14 @@ def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, d
         world[acting] = maps.decode(index[torch.as_tensor(acting)], views.select(acting))
         if before_step is not None:
             before_step(world, acting.copy())
-        before, coverage_before = envs.positions(), infos["coverage"].copy()
+        before, coverage_before = positions, infos["coverage"].copy()
         obs, reward, terminated, truncated, infos = envs.step(np.nan_to_num(world))  # ended rows are ignored
+        positions = envs.positions()
         records.append({"images": images, "mask": mask, "index": index, "world": world,
                         "acting": acting.copy(), "reward": reward, "terminated": terminated & acting,
                         "truncated": truncated & acting, "coverage_before": coverage_before,
                         "coverage": infos["coverage"], "initial_coverage": infos["initial_coverage"],
                         "improved": infos["improved"], "end_reason": np.asarray(infos["end_reason"], dtype=object),
-                        "before": before, "after": envs.positions(), **extra})
+                        "before": before, "after": positions, **extra})
         acting &= ~(terminated | truncated)
     return records, (images, mask, views), initial

@@ -102,7 +102,7 @@ def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, ch
     from taichi_cloth.render import Camera
     R, S, H, W = probs.shape
     p = probs.cpu().numpy()
-    r_chosen, s_chosen = chosen // (S * H * W), chosen // (H * W) % S
+    r_chosen, s_chosen = (int(v) for v in maps.unravel(torch.tensor([chosen]))[:2])
     zoom = max(1, math.ceil(96 / H))
     images, valid = views.images[0].cpu().numpy(), views.valid[0].cpu().numpy()
     heat = log_heat(p)
