@@ -6,7 +6,8 @@
 
 Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
 self-collision on. Then `hang_*` rows: the largest edge strain of a towel held at a corner and a
-shirt held at a sleeve cuff for 2 s, at several particle spacings.
+shirt held at a sleeve cuff for 2 s, at several particle spacings. Then `place_*` rows: how far the
+grasped point ends from where the gripper put it, over random pick-and-places.
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
   constraint stage (serial sweeps, best of 3), next to a bare serial Gauss-Seidel distance loop in
@@ -184,6 +185,35 @@ def hanging_rows() -> list[dict]:
     return rows
 
 
+def placement_rows(cases: int = 16) -> list[dict]:
+    """Where the grasped point ends: random pick-and-places (10-30 cm) of the flat garment, each
+    from the rest pose; the distance, after settling, from where the gripper put it."""
+    rows = []
+    for category, spacing in (("towel", 0.03), ("shirt", 0.015)):
+        g = make_garment(category, seed=0, spacing=spacing)
+        sim = ClothSim(g, batch=1, config=SimConfig())
+        rng = np.random.default_rng(0)
+        errors = []
+        for _ in range(cases):
+            sim.reset()
+            pick = g.rest_positions[rng.integers(g.n_particles), :2].astype(np.float64)
+            angle, length = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.3)
+            place = np.clip(pick + length * np.array([np.cos(angle), np.sin(angle)]), -0.5, 0.5)
+            sim.grasp(0, pick[None])
+            held = sim.grip.to_numpy()[0] == 0
+            sim.release(0)
+            start = sim.positions()[0, held].mean(axis=0)
+            pick_and_place(sim, pick[None], place[None])
+            moved = sim.positions()[0, held].mean(axis=0) - start
+            errors.append(float(np.linalg.norm(moved[:2] - (place - pick))))
+        errors = np.array(errors)
+        rows.append({"scene": f"place_{category}", "spacing": spacing, "cases": cases,
+                     "placement_error_cm_median": round(100 * float(np.median(errors)), 1),
+                     "placement_error_cm_max": round(100 * float(errors.max()), 1),
+                     "within_2cm": int((errors < 0.02).sum())})
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", action="store_true", help="print one JSON object per line")
@@ -203,6 +233,7 @@ def main():
     rows.append(bench_scene("shirt", make_garment("shirt"), config, args.envs, arch, np.array([0.2, 0.05]),
                             np.array([-0.1, 0.05])))
     rows += hanging_rows()
+    rows += placement_rows()
     for row in rows:
         row["cpu_cores"] = os.cpu_count()
         print(json.dumps(row) if args.json else row, flush=True)

@@ -30,6 +30,8 @@ if typing.TYPE_CHECKING:
 
 GRAVITY = 9.81          # m/s^2, along -z
 NO_GRIPPER = -1
+BAD, MOVING, FASTEST = 0, 1, 2  # columns of ClothSim.frame_stats
+PATCH_SIZE = 0.1        # m, side of the rest-pose squares that bound motion for the neighbour lists
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,8 @@ class SimConfig:
     kinetic_friction: float = 0.6      # Coulomb mu_k against the table
     max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
     neighbor_margin: float = 1.5       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
-    max_neighbors: int = 96            # neighbour list capacity per particle (see neighbor_overflows)
+    max_neighbors: int = 96            # neighbour list capacity per particle, serial solver: its pairs with
+                                       # higher indices (see neighbor_overflows)
     grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
     max_grippers: int = 2              # grippers per cloth
     blowup_speed: float = 50.0         # m/s; a faster particle (or a NaN) raises ClothSimError
@@ -211,14 +214,16 @@ class ClothSim:
         self.rebuild = ti.field(ti.i32, shape=B)        # parallel solver: lists rebuilt this substep
         self.rebuild_count = ti.field(ti.i32, shape=B)  # neighbour searches so far (a cost statistic)
         self.overflow = ti.field(ti.i32, shape=B)       # a neighbour list was full (contacts missed)
-        self.speed = ti.field(ti.f32, shape=B)          # fastest particle, m/s
-        self.moving = ti.field(ti.i32, shape=B)         # particles faster than rest_speed
-        self.bad = ti.field(ti.i32, shape=B)            # NaN or blow-up seen
+        # per frame, written by the frame kernel into this host array (no field read-back): NaN or
+        # blow-up seen, particles faster than rest_speed, fastest particle (m/s)
+        self.frame_stats = np.zeros((B, 3), np.float32)
+        self.uploaded_active = None                      # the `active` mask last copied to the field
         # spatial hash (per cloth, counting sort): cell h holds entries[start[h]:start[h+1]]
         self.hash_size = H = 1 << max(4, int(math.ceil(math.log2(2 * N))))
         self.cell_start = ti.field(ti.i32, shape=(B, H + 1))
         self.cell_entries = ti.field(ti.i32, shape=(B, N))
         self.cell_positions = ti.Vector.field(3, ti.f32, shape=(B, N))
+        self.cell_coords = ti.Vector.field(3, ti.i32, shape=(B, N))   # the cell of each entry
         # neighbour lists within neighbor_radius; the gathering solver lists each pair twice
         self.list_capacity = K = config.max_neighbors * (2 if solver == "parallel" else 1)
         self.neighbors = ti.field(ti.i32, shape=(B, N, K if config.self_collision else 1))
@@ -232,6 +237,22 @@ class ClothSim:
         self.x_build = ti.Vector.field(3, ti.f32, shape=(B, N))  # positions when the lists were built
         self.drift = ti.field(ti.f32, shape=B)                   # max_i |d_i - d_reference| since then
         self.last_move = ti.field(ti.f32, shape=B)               # the same over the last substep
+        # When that bound runs out (a cloth swinging, folding or landing), a finer one: particles are
+        # grouped into patches (squares of the rest pose; the back layer apart from the front layer
+        # and the seam). A pair now in contact lies in two patches P, Q whose boxes are now within
+        # `thickness`, and its relative displacement is at most rho_P + rho_Q + |m_P - m_Q| (m:
+        # centre, rho: half diagonal of a patch's box of displacements): a swinging or folding cloth
+        # keeps it small far longer than the whole-garment bound.
+        cell = np.floor(rest[:, :2] / PATCH_SIZE).astype(np.int64)
+        side = (np.asarray(garment.layer) == 0).astype(np.int64)
+        _, patch = np.unique(np.stack([cell[:, 0], cell[:, 1], side], axis=1), axis=0, return_inverse=True)
+        self.n_patches = P = int(patch.max()) + 1
+        self.patch = ti.field(ti.i32, shape=N)
+        self.patch.from_numpy(patch.reshape(-1).astype(np.int32))
+        self.patch_lo = ti.Vector.field(3, ti.f32, shape=(B, P))  # box of the patch's positions
+        self.patch_hi = ti.Vector.field(3, ti.f32, shape=(B, P))
+        self.shift_lo = ti.Vector.field(3, ti.f32, shape=(B, P))  # box of its displacements since the build
+        self.shift_hi = ti.Vector.field(3, ti.f32, shape=(B, P))
 
         self.w0.from_numpy(self.inv_mass0)
         self.pair.from_numpy(pairs)
@@ -244,6 +265,8 @@ class ClothSim:
         ring = two_ring(stretch, N)
         self.ring = ti.field(ti.i32, shape=ring.shape)
         self.ring.from_numpy(ring)
+        self.ring_last = ti.field(ti.i32, shape=N)  # the largest index in the ring (-1: empty)
+        self.ring_last.from_numpy(np.where(ring < N, ring, -1).max(axis=1).astype(np.int32))
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -262,8 +285,6 @@ class ClothSim:
         B, N = self.batch, self.n_particles
         fresh = {  # field: its value for a freshly set cloth, (B, ...) broadcastable
             self.x: x, self.v: v, self.x_prev: x, self.x_frame: x,
-            self.speed: np.zeros(B, np.float32),
-            self.moving: np.full(B, N, np.int32),  # not settled until a frame has been stepped
             self.gripper: np.zeros((B, self.config.max_grippers, 3), np.float32),
             self.gripper_target: np.zeros((B, self.config.max_grippers, 3), np.float32),
             self.w: np.broadcast_to(self.inv_mass0, (B, N)),
@@ -273,6 +294,7 @@ class ClothSim:
             self.overflow: np.zeros(B, np.int32),
             self.last_move: np.zeros(B, np.float32),
         }
+        self.frame_stats[envs] = (0.0, N, 0.0)  # not settled until a frame has been stepped
         for f, value in fresh.items():
             if envs.all():
                 f.from_numpy(np.ascontiguousarray(value))
@@ -368,9 +390,12 @@ class ClothSim:
             raise ValueError(f"gripper targets must have shape ({self.batch}, 3), got {targets.shape}")
         if not np.isfinite(targets).all():
             raise ValueError("gripper targets contain NaN or inf")
-        t = self.gripper_target.to_numpy()
-        t[:, gripper] = targets
-        self.gripper_target.from_numpy(t)
+        self._set_gripper_target(gripper, np.ascontiguousarray(targets))
+
+    @ti.kernel
+    def _set_gripper_target(self, gripper: ti.i32, targets: ti.types.ndarray()):
+        for b in range(self.batch):
+            self.gripper_target[b, gripper] = ti.Vector([targets[b, 0], targets[b, 1], targets[b, 2]])
 
     def gripper_positions(self) -> np.ndarray:
         """(B, G, 3) gripper positions at the end of the last frame (or where they grasped), m."""
@@ -429,14 +454,17 @@ class ClothSim:
 
         Raises ClothSimError, naming the environment, on NaN or blow-up.
         """
-        self.active.from_numpy(self.env_mask(active, "active").astype(np.int32))
+        mask = self.env_mask(active, "active").astype(np.int32)
+        if self.uploaded_active is None or not np.array_equal(mask, self.uploaded_active):
+            self.active.from_numpy(mask)
+            self.uploaded_active = mask
         for _ in range(frames):
-            self._begin_frame()
             if self.solver == "serial":
-                self._frame_serial()
+                self._frame_serial(self.frame_stats)
             else:
+                self._begin_frame()
                 self._frame_parallel()
-            self._end_frame()
+                self._end_frame(self.frame_stats)
             self._check()
 
     def settle(self, max_frames: int = 120, min_frames: int = 3) -> np.ndarray:
@@ -459,7 +487,7 @@ class ClothSim:
     def settled(self) -> np.ndarray:
         """(B,) True where fewer than `rest_fraction` of the particles moved faster than
         `rest_speed` in the last frame (a few particles jittering in a pile do not count)."""
-        return self.moving.to_numpy() < self.config.rest_fraction * self.n_particles
+        return self.frame_stats[:, MOVING] < self.config.rest_fraction * self.n_particles
 
     def neighbor_overflows(self) -> np.ndarray:
         """(B,) True where a neighbour list overflowed since the last reset: some contacts were
@@ -468,10 +496,10 @@ class ClothSim:
 
     def max_speed(self) -> np.ndarray:
         """(B,) speed of the fastest particle of each cloth after the last frame, m/s."""
-        return self.speed.to_numpy()
+        return self.frame_stats[:, FASTEST].copy()
 
     def _check(self) -> None:
-        bad = self.bad.to_numpy()
+        bad = self.frame_stats[:, BAD] > 0
         if bad.any():
             b = int(np.flatnonzero(bad)[0])
             raise ClothSimError(
@@ -484,28 +512,31 @@ class ClothSim:
         for b, i in self.x:
             self.x_frame[b, i] = self.x[b, i]
 
-    @ti.kernel
-    def _end_frame(self):
-        """Gripper reaches its target; per-cloth NaN/blow-up flags and fastest particle, measured
-        over the whole frame (|x_end - x_start| / frame_dt): a particle resting on another layer
-        carries a velocity of about g dt inside a substep but does not move."""
-        for b, g in self.gripper:
-            if self.active[b]:
+    @ti.func
+    def end_frame(self, b, stats: ti.template()):
+        """Gripper reaches its target; cloth b's NaN/blow-up flag, moving particles and fastest
+        particle, measured over the whole frame (|x_end - x_start| / frame_dt): a particle resting
+        on another layer carries a velocity of about g dt inside a substep but does not move."""
+        if self.active[b]:
+            for g in range(self.config.max_grippers):
                 self.gripper[b, g] = self.gripper_target[b, g]
-        for b in range(self.batch):
-            self.speed[b] = 0.0
-            self.moving[b] = 0
-            self.bad[b] = 0
-        for b, i in self.x:
+        bad, moving, fastest = 0, 0, 0.0
+        for i in range(self.n_particles):
             s2 = self.v[b, i].norm_sqr()
             finite = not (ti.math.isnan(s2) or ti.math.isinf(s2) or ti.math.isnan(self.x[b, i].sum()))
             if not finite or s2 > self.config.blowup_speed ** 2:
-                self.bad[b] = 1
+                bad = 1
             elif self.active[b]:
                 speed = (self.x[b, i] - self.x_frame[b, i]).norm() / self.config.frame_dt
-                ti.atomic_max(self.speed[b], speed)
+                fastest = ti.max(fastest, speed)
                 if speed > self.config.rest_speed:
-                    self.moving[b] += 1
+                    moving += 1
+        stats[b, BAD], stats[b, MOVING], stats[b, FASTEST] = bad, moving, fastest
+
+    @ti.kernel
+    def _end_frame(self, stats: ti.types.ndarray()):
+        for b in range(self.batch):  # a thread per cloth, its particles in a serial loop (no atomics)
+            self.end_frame(b, stats)
 
     # ---------------------------------------------------------- the stages
     @ti.func
@@ -589,18 +620,20 @@ class ClothSim:
             self.cell_start[b, h] = k
             self.cell_entries[b, k] = i
             self.cell_positions[b, k] = self.x[b, i]  # scanned in cell order: contiguous reads
+            self.cell_coords[b, k] = self.cell_of(self.x[b, i])
 
     @ti.func
     def find_neighbors(self, b, i):
-        """Particle i's list: the particles j within `neighbor_radius` that are not mesh neighbours.
-        The gathering solver lists every such j from the 27 cells around i. The serial one stores
-        each pair once, with the particle whose cell comes first: it scans only the 13 cells after
-        its own (and its own cell for j > i), which halves the search."""
+        """The particles j within `neighbor_radius` of particle i that are not mesh neighbours.
+        The gathering solver lists every such j in i's list, from the 27 cells around i. The serial
+        one lists each pair once, in the list of its lower index: it scans only the 13 cells after
+        i's own (and its own cell for j > i), which halves the search."""
         r2 = self.config.neighbor_radius ** 2
         xi = self.x[b, i]
         ci = self.cell_of(xi)
-        count = 0
         first = 13 if ti.static(self.solver == "serial") else 0  # offset 13 is the cell itself
+        if ti.static(self.solver == "parallel"):
+            self.neighbor_count[b, i] = 0
         for o in range(first, 27):
             off = ti.Vector([o // 9 - 1, o // 3 % 3 - 1, o % 3 - 1])  # lexicographic: o > 13 is after
             h = self.hash_cell(ci + off)
@@ -609,30 +642,50 @@ class ClothSim:
                 listed = j != i
                 if ti.static(self.solver == "serial"):
                     listed = j > i or o > 13
-                # nested ifs: Taichi's `and` evaluates both sides
+                # nested ifs: each test runs only when the cheaper one before it passed
                 if listed:
                     xj = self.cell_positions[b, k]
                     if (xi - xj).norm_sqr() < r2:
                         # the bucket may hold other cells' particles (hash collisions): take j only
                         # through its own cell, so no pair is listed twice
-                        if all(self.cell_of(xj) == ci + off):
+                        if all(self.cell_coords[b, k] == ci + off):
                             if not self.in_ring(i, j):
-                                if count < self.list_capacity:
-                                    self.neighbors[b, i, count] = j
-                                    count += 1
+                                if ti.static(self.solver == "serial"):
+                                    self.add_neighbor(b, ti.min(i, j), ti.max(i, j))
                                 else:
-                                    self.overflow[b] = 1
-        self.neighbor_count[b, i] = count
+                                    self.add_neighbor(b, i, j)
+
+    @ti.func
+    def add_neighbor(self, b, i, j):
+        count = self.neighbor_count[b, i]
+        if count < self.list_capacity:
+            self.neighbors[b, i, count] = j
+            self.neighbor_count[b, i] = count + 1
+        else:
+            self.overflow[b] = 1
+
+    @ti.func
+    def sort_neighbors(self, b, i):
+        """Insertion sort of i's list: the contacts are then resolved in index order, whatever the
+        cells, the margin or the moment the lists were built."""
+        for k in range(1, self.neighbor_count[b, i]):
+            j = self.neighbors[b, i, k]
+            m = k
+            while m > 0 and self.neighbors[b, i, m - 1] > j:
+                self.neighbors[b, i, m] = self.neighbors[b, i, m - 1]
+                m -= 1
+            self.neighbors[b, i, m] = j
 
     @ti.func
     def in_ring(self, i, j):
         """Is j within two mesh edges of i? (a scan of i's sorted ring)"""
         found = False
-        for k in range(self.ring.shape[1]):
-            r = self.ring[i, k]
-            if r >= j:
-                found = r == j
-                break
+        if j <= self.ring_last[i]:
+            for k in range(self.ring.shape[1]):
+                r = self.ring[i, k]
+                if r >= j:
+                    found = r == j
+                    break
         return found
 
     @ti.func
@@ -695,10 +748,46 @@ class ClothSim:
         return 2.0 * (self.drift[b] + self.last_move[b]) > self.config.neighbor_margin * self.config.thickness
 
     @ti.func
+    def patches_moved(self, b):
+        """The patch bound: may some pair now in contact have moved by the margin since the build?"""
+        big = ti.Vector([1e9, 1e9, 1e9])
+        for p in range(self.n_patches):
+            self.patch_lo[b, p], self.patch_hi[b, p] = big, -big
+            self.shift_lo[b, p], self.shift_hi[b, p] = big, -big
+        for i in range(self.n_particles):
+            p = self.patch[i]
+            x = self.x[b, i]
+            d = x - self.x_build[b, i]
+            self.patch_lo[b, p] = ti.min(self.patch_lo[b, p], x)
+            self.patch_hi[b, p] = ti.max(self.patch_hi[b, p], x)
+            self.shift_lo[b, p] = ti.min(self.shift_lo[b, p], d)
+            self.shift_hi[b, p] = ti.max(self.shift_hi[b, p], d)
+        h = self.config.thickness
+        limit = self.config.neighbor_margin * h
+        moved = self.drift[b] > 1e8  # never built (or state reset): rebuild
+        for p in range(self.n_patches):
+            if not moved:
+                centre_p = 0.5 * (self.shift_lo[b, p] + self.shift_hi[b, p])
+                rho_p = 0.5 * (self.shift_hi[b, p] - self.shift_lo[b, p]).norm()
+                for q in range(p, self.n_patches):
+                    gap = ti.max(self.patch_lo[b, q] - self.patch_hi[b, p], self.patch_lo[b, p] - self.patch_hi[b, q], 0.0)
+                    if gap.norm_sqr() < h * h:
+                        centre_q = 0.5 * (self.shift_lo[b, q] + self.shift_hi[b, q])
+                        rho_q = 0.5 * (self.shift_hi[b, q] - self.shift_lo[b, q]).norm()
+                        if rho_p + rho_q + (centre_p - centre_q).norm() > limit:
+                            moved = True
+                            break
+        return moved
+
+    @ti.func
     def rebuild_neighbors(self, b):
         self.build_hash(b)
         for i in range(self.n_particles):
+            self.neighbor_count[b, i] = 0
+        for i in range(self.n_particles):
             self.find_neighbors(b, i)
+        for i in range(self.n_particles):
+            self.sort_neighbors(b, i)
             self.x_build[b, i] = self.x[b, i]
         self.drift[b] = 0.0
         self.rebuild_count[b] += 1
@@ -728,12 +817,15 @@ class ClothSim:
 
     # ------------------------------------------------------ serial (CPU) frame
     @ti.kernel
-    def _frame_serial(self):
+    def _frame_serial(self, stats: ti.types.ndarray()):
         """One frame: cloths in parallel, each cloth's substeps and sweeps serial (Gauss-Seidel)."""
         dt = self.config.dt
         # Taichi runs a parallel loop of a few iterations on one thread, so the loop spans
         # (cloth, particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
         for b, first in ti.ndrange(self.batch, self.n_particles):
+            if first == 0:
+                for i in range(self.n_particles):
+                    self.x_frame[b, i] = self.x[b, i]
             if first == 0 and self.active[b]:
                 for s in range(self.config.substeps):
                     t = (s + 1.0) / self.config.substeps
@@ -746,7 +838,8 @@ class ClothSim:
                         self.solve_tether(b, i)
                     if ti.static(self.config.self_collision):
                         if self.lists_expired(b):
-                            self.rebuild_neighbors(b)
+                            if self.patches_moved(b):
+                                self.rebuild_neighbors(b)
                         for i in range(self.n_particles):
                             self.self_collide_gs(b, i)
                     for i in range(self.n_particles):
@@ -759,6 +852,8 @@ class ClothSim:
                         largest_drift = ti.max(largest_drift, (self.x[b, i] - self.x_build[b, i] - drift_ref).norm())
                     self.last_move[b] = largest_move
                     self.drift[b] = largest_drift
+            if first == 0:
+                self.end_frame(b, stats)
 
     # ---------------------------------------------------- parallel (GPU) frame
     def _frame_parallel(self):
@@ -794,12 +889,15 @@ class ClothSim:
     @ti.kernel
     def _refresh_neighbors_all(self):
         for b in range(self.batch):
-            self.rebuild[b] = self.active[b] and self.lists_expired(b)
-            if self.rebuild[b]:
-                self.build_hash(b)
+            self.rebuild[b] = 0
+            if self.active[b] and self.lists_expired(b):
+                if self.patches_moved(b):
+                    self.rebuild[b] = 1
+                    self.build_hash(b)
         for b, i in self.x:
             if self.rebuild[b]:
                 self.find_neighbors(b, i)
+                self.sort_neighbors(b, i)
                 self.x_build[b, i] = self.x[b, i]
         for b in range(self.batch):
             if self.rebuild[b]:
