@@ -615,12 +615,13 @@ class ClothSim:
             self.cell_start[b, h] = total
         self.cell_start[b, H] = total
         for i in range(self.n_particles):
-            h = self.hash_cell(self.cell_of(self.x[b, i]))
+            cell = self.cell_of(self.x[b, i])
+            h = self.hash_cell(cell)
             k = self.cell_start[b, h] - 1
             self.cell_start[b, h] = k
             self.cell_entries[b, k] = i
             self.cell_positions[b, k] = self.x[b, i]  # scanned in cell order: contiguous reads
-            self.cell_coords[b, k] = self.cell_of(self.x[b, i])
+            self.cell_coords[b, k] = cell
 
     @ti.func
     def find_neighbors(self, b, i):
