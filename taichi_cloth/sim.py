@@ -4,7 +4,7 @@ One substep, in order (each stage is a `ti.func` with the equation it implements
 
     predict         v += g dt, damping, speed clamp, x* = x + v dt   (grasped particles follow their gripper)
     solve_distance  XPBD distance constraints: stretch on mesh edges, bending across adjacent triangles
-    solve_tether    while held: each particle within its rest-mesh distance of the nearest held one
+    solve_tether    while held: each particle within its rest-surface distance of the nearest held one
     self_collide    particle-particle repulsion with Coulomb friction, pairs from a spatial hash
     collide_ground  table contact with position-based Coulomb friction
     update_velocity v = (x* - x) / dt
@@ -142,6 +142,18 @@ def two_ring(edges: np.ndarray, n_particles: int) -> np.ndarray:
     return table
 
 
+def triangle_corners(rest: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each triangle corner c with the opposite edge (a, b), in the triangle's own plane: a at the
+    origin, b at (l_ab, 0), c at (c_x, c_y > 0). Returns ids (3F, 3) = (a, b, c) and shapes
+    (3F, 5) = (l_ab, c_x, c_y, l_ac, l_bc), for `ClothSim._compute_tethers`."""
+    ids = np.concatenate([faces[:, [1, 2, 0]], faces[:, [2, 0, 1]], faces[:, [0, 1, 2]]]).astype(np.int32)
+    a, b, c = (rest[ids[:, k]] for k in range(3))
+    l_ab, l_ac, l_bc = (np.linalg.norm(u, axis=1) for u in (b - a, c - a, c - b))
+    c_x = np.einsum("ij,ij->i", c - a, b - a) / np.maximum(l_ab, 1e-12)
+    c_y = np.sqrt(np.maximum(l_ac ** 2 - c_x ** 2, 0.0))
+    return ids, np.stack([l_ab, c_x, c_y, l_ac, l_bc], axis=1).astype(np.float32)
+
+
 def particle_masses(garment: "Garment", density: float) -> np.ndarray:
     """Each particle carries a third of the area of its triangles (lumped mass, kg)."""
     p = garment.rest_positions.astype(np.float64)
@@ -192,17 +204,15 @@ class ClothSim:
         self.grip_offset = ti.Vector.field(3, ti.f32, shape=(B, N))
         self.dx = ti.Vector.field(3, ti.f32, shape=(B, N))       # parallel solver: gathered corrections
         self.anchor = ti.field(ti.i32, shape=(B, N))             # nearest held particle, or -1
-        self.anchor_dist = ti.field(ti.f32, shape=(B, N))        # rest-mesh distance to it, m
+        self.anchor_dist = ti.field(ti.f32, shape=(B, N))        # rest-surface distance to it, m
+        self.source_dist = ti.field(ti.f32, shape=(B, N))        # the same from one held particle
         # garment data shared by all cloths
         self.w0 = ti.field(ti.f32, shape=N)
         self.pair = ti.Vector.field(2, ti.i32, shape=C)
-        # tether distances run along the mesh edges and the bending pairs of one layer: the extra
-        # directions bring graph distances within a few percent of true surface distances
-        layer = np.asarray(garment.layer)
-        same_side = (layer[bend[:, 0]] == layer[bend[:, 1]]) | (layer[bend[:, 0]] == 2) | (layer[bend[:, 1]] == 2)
-        paths = np.concatenate([stretch, bend[same_side]]).astype(np.int32)
-        self.path = ti.Vector.field(2, ti.i32, shape=len(paths))
-        self.path_length = ti.field(ti.f32, shape=len(paths))
+        # tether distances are surface distances of the rest pose, propagated across its triangles
+        corners, corner_shape = triangle_corners(rest, garment.faces)
+        self.corner = ti.Vector.field(3, ti.i32, shape=len(corners))
+        self.corner_shape = ti.Vector.field(5, ti.f32, shape=len(corners))
         self.rest_length = ti.field(ti.f32, shape=C)
         self.alpha = ti.field(ti.f32, shape=C)
         self.lagrange = ti.field(ti.f32, shape=(B, C) if config.iterations > 1 else (1, 1))
@@ -259,9 +269,8 @@ class ClothSim:
         self.rest_length.from_numpy(np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1)
                                     .astype(np.float32))
         self.alpha.from_numpy(compliance.astype(np.float32))
-        self.path.from_numpy(paths)
-        self.path_length.from_numpy(np.linalg.norm(rest[paths[:, 0]] - rest[paths[:, 1]], axis=1)
-                                    .astype(np.float32))
+        self.corner.from_numpy(corners)
+        self.corner_shape.from_numpy(corner_shape)
         ring = two_ring(stretch, N)
         self.ring = ti.field(ti.i32, shape=ring.shape)
         self.ring.from_numpy(ring)
@@ -417,31 +426,63 @@ class ClothSim:
 
     @ti.kernel
     def _compute_tethers(self, envs: ti.types.ndarray()):
-        """Rest-mesh distance from every particle to the nearest held one (Bellman-Ford sweeps
-        along the tether paths, forwards then backwards, until nothing changes)."""
+        """Rest-surface distance from every particle to the nearest held one: from each held
+        particle in turn, sweeps over the triangle corners (forwards, then backwards, until nothing
+        changes). Corner c of triangle (a, b, c) takes the shorter of the paths through a and
+        through b, and the straight line from the held particle: unfolded into the triangle's
+        plane, it lies at s with |s - a| = d_a, |s - b| = d_b, on the far side of ab, and
+        d_c = |c - s| when the segment sc crosses ab. Exact on a flat convex cloth; around a concave
+        outline the path bends at its corners, as a true surface distance does. A particle already
+        nearer to an earlier held particle does not pass distances on (by the triangle inequality,
+        nor would the particles beyond it)."""
+        n_corners = self.corner.shape[0]
         for b, first in ti.ndrange(self.batch, self.n_particles):  # one cloth per thread
             if first == 0 and envs[b]:
                 for i in range(self.n_particles):
-                    held = self.grip[b, i] != NO_GRIPPER
-                    self.anchor[b, i] = i if held else NO_GRIPPER
-                    self.anchor_dist[b, i] = 0.0 if held else 1e9
-                changed = True
-                while changed:
-                    changed = False
-                    n_paths = self.path.shape[0]
-                    for k in range(2 * n_paths):
-                        e = k if k < n_paths else 2 * n_paths - 1 - k
-                        i, j = self.path[e][0], self.path[e][1]
-                        via = self.anchor_dist[b, i] + self.path_length[e]
-                        if via < self.anchor_dist[b, j] - 1e-7:
-                            self.anchor_dist[b, j] = via
-                            self.anchor[b, j] = self.anchor[b, i]
-                            changed = True
-                        via = self.anchor_dist[b, j] + self.path_length[e]
-                        if via < self.anchor_dist[b, i] - 1e-7:
-                            self.anchor_dist[b, i] = via
-                            self.anchor[b, i] = self.anchor[b, j]
-                            changed = True
+                    self.anchor[b, i] = NO_GRIPPER
+                    self.anchor_dist[b, i] = 1e9
+                for h in range(self.n_particles):
+                    if self.grip[b, h] != NO_GRIPPER:
+                        for i in range(self.n_particles):
+                            self.source_dist[b, i] = 1e9
+                        self.source_dist[b, h] = 0.0
+                        changed = True
+                        while changed:
+                            changed = False
+                            for k in range(2 * n_corners):
+                                e = k if k < n_corners else 2 * n_corners - 1 - k
+                                if self.corner_update(b, e):
+                                    changed = True
+                        for i in range(self.n_particles):
+                            if self.source_dist[b, i] < self.anchor_dist[b, i]:
+                                self.anchor_dist[b, i] = self.source_dist[b, i]
+                                self.anchor[b, i] = h
+
+    @ti.func
+    def corner_update(self, b, e):
+        """One corner of `_compute_tethers`' sweep; True if it shortened the corner's distance."""
+        i, j, c = self.corner[e][0], self.corner[e][1], self.corner[e][2]
+        l_ab, c_x, c_y = self.corner_shape[e][0], self.corner_shape[e][1], self.corner_shape[e][2]
+        d_a, d_b = self.source_dist[b, i], self.source_dist[b, j]
+        open_a = d_a < 1e8 and d_a <= self.anchor_dist[b, i]
+        open_b = d_b < 1e8 and d_b <= self.anchor_dist[b, j]
+        best = self.source_dist[b, c]
+        if open_a:
+            best = ti.min(best, d_a + self.corner_shape[e][3])
+        if open_b:
+            best = ti.min(best, d_b + self.corner_shape[e][4])
+        if open_a and open_b and l_ab > 0.0:
+            s_x = (d_a * d_a - d_b * d_b + l_ab * l_ab) / (2.0 * l_ab)
+            s_y2 = d_a * d_a - s_x * s_x
+            if s_y2 > 0.0:
+                s_y = -ti.sqrt(s_y2)
+                cross = s_x + (c_x - s_x) * (-s_y) / (c_y - s_y)  # where the segment sc meets ab
+                if 0.0 <= cross <= l_ab:
+                    best = ti.min(best, ti.sqrt((c_x - s_x) ** 2 + (c_y - s_y) ** 2))
+        shorter = best < self.source_dist[b, c] - 1e-7
+        if shorter:
+            self.source_dist[b, c] = best
+        return shorter
 
     def _check_gripper(self, gripper: int) -> None:
         if not 0 <= gripper < self.config.max_grippers:
@@ -583,7 +624,7 @@ class ClothSim:
     @ti.func
     def solve_tether(self, b, i):
         """Long-range attachment (Kim et al. 2012) while the cloth is held: a particle stays within
-        its rest-mesh distance L of the nearest held particle a, |x_i - x_a| <= L (one-sided)."""
+        its rest-surface distance L of the nearest held particle a, |x_i - x_a| <= L (one-sided)."""
         a = self.anchor[b, i]
         if a != NO_GRIPPER and self.w[b, i] > 0.0:
             d = self.x[b, i] - self.x[b, a]

@@ -32,7 +32,7 @@ from .render import WORKSPACE, Renderer, flat_area
 from .sim import ClothSim, SimConfig, init_taichi
 
 FORMAT = "taichi-cloth-tasks"
-GENERATOR_VERSION = 2           # bump when the recipe below changes what a seed produces
+GENERATOR_VERSION = 3           # bump when the recipe below changes what a seed produces
 TASK_SPACING = 0.02             # m; shipped task sets use this coarser garment (CPU friendly)
 GARMENT_SEED = {"train": 0, "test": 1}  # proportion seeds: train and test are different garments
 KIND_HARD, KIND_EASY = 0, 1

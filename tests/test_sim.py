@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from taichi_cloth.garments import CATEGORIES, make_garment
+from taichi_cloth.garments import CATEGORIES, DEFAULT_SPACING, make_garment
 from taichi_cloth.primitive import PickPlaceConfig, gripper_path, pick_and_place
 from taichi_cloth.render import Renderer, flat_area
 from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig, two_ring
@@ -56,8 +56,10 @@ def test_drop_settles_on_table(category):
     assert non_neighbour_min_distance(garment, x) > 0.5 * CFG.thickness
 
 
-def test_hanging_strain(towel, towel_sim):
-    sim = towel_sim
+@pytest.mark.parametrize("spacing", [COARSE, DEFAULT_SPACING])
+def test_hanging_strain(spacing):
+    towel = make_garment("towel", seed=0, spacing=spacing)
+    sim = ClothSim(towel, batch=1, config=CFG)
     sim.reset(lifted(towel, 0.8))
     corner = int(np.argmin(towel.rest_positions[:, 0] + towel.rest_positions[:, 1]))
     p = sim.positions()[0, corner]
@@ -65,9 +67,41 @@ def test_hanging_strain(towel, towel_sim):
     sim.move_gripper(0, sim.gripper_positions()[:, 0])
     sim.step(120)
     strain = float(sim.edge_strain()[0])
-    print(f"hanging 2 s from a corner: max edge strain {strain:.3f}")
+    print(f"hanging 2 s from a corner, {spacing * 1000:.0f} mm spacing: max edge strain {strain:.3f}")
     assert strain <= 0.10
     assert sim.positions()[0, :, 2].min() > 0.0, "a 0.5 m towel hung 0.8 m up must not touch the table"
+
+
+def nearest_held_distance(garment, sim):
+    held = np.flatnonzero(sim.grip.to_numpy()[0] >= 0)
+    r = garment.rest_positions
+    return np.linalg.norm(r[:, None] - r[held][None], axis=2).min(axis=1), sim.anchor_dist.to_numpy()[0]
+
+
+def test_tethers_are_rest_surface_distances(towel, towel_sim):
+    # a flat convex towel: the surface distance is the straight line, from any held particle
+    sim = towel_sim
+    sim.reset()
+    assert sim.grasp(0, towel.rest_positions[[len(towel.rest_positions) // 3], :2])[0] >= 1
+    straight, tether = nearest_held_distance(towel, sim)
+    np.testing.assert_allclose(tether, straight, rtol=1e-5, atol=1e-6)
+    sim.release(0)
+    # pants held at the right leg's hem: a path to the left leg goes round the crotch, the corner
+    # of the outline between the legs, so it is at least as long as the two straight pieces
+    pants = make_garment("pants", seed=0, spacing=COARSE)
+    sim = ClothSim(pants, batch=1, config=CFG)
+    r = pants.rest_positions
+    hem = int(np.argmin(r[:, 1] - 0.1 * r[:, 0]))          # the right leg's hem, outer corner
+    assert sim.grasp(0, r[[hem], :2])[0] >= 1
+    straight, tether = nearest_held_distance(pants, sim)
+    assert (tether >= straight - 1e-5).all(), "a tether shorter than the rest pose allows"
+    crotch = int(np.argmin(np.where(np.abs(r[:, 0]) < 0.5 * COARSE, r[:, 1], np.inf)))
+    left = (r[:, 0] < r[crotch, 0] - 2 * COARSE) & (r[:, 1] < r[crotch, 1] - 2 * COARSE)
+    held = np.flatnonzero(sim.grip.to_numpy()[0] >= 0)
+    around = (np.linalg.norm(r[left] - r[crotch], axis=1)
+              + np.linalg.norm(r[held] - r[crotch], axis=1).min())
+    assert left.sum() > 10 and (tether[left] >= around - 1e-4).all()
+    assert (tether[left] < 1.3 * around).all(), "tethers far looser than the surface distance"
 
 
 def test_crumpled_drop_keeps_layers_apart():
