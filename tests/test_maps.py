@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from policy.maps import ActionMapConfig, ActionMaps, SpatialActions, observation_tensors
+from taichi_cloth.sim import SimConfig
 
 RES = 64
 CONFIG = ActionMapConfig(rotations=8, scales=(1.0, 2.0, 3.0), place_pixels=5, margin=4, adaptive=False)
@@ -137,9 +138,19 @@ def test_spatial_wrapper(tmp_path):
     mask = obs["action_mask"]
     assert mask.shape == (CONFIG.rotations * len(CONFIG.scales) * RES * RES,)
     assert mask.dtype == np.int8 and mask.any() and env.action_space.n == mask.size
-    index = int(np.flatnonzero(mask)[len(np.flatnonzero(mask)) // 2])
+    # a valid pick is on a cloth pixel; on this coarse towel (5 cm spacing) not every cloth pixel
+    # lies within the 2 cm grasp radius of a particle, so take the first valid index from the
+    # middle on whose pick point does
     maps = ActionMaps(CONFIG, RES)
-    expected = maps.decode(torch.tensor([index]), maps.views(*observation_tensors(obs)))[0]
+    views = maps.views(*observation_tensors(obs))
+    particles = env.unwrapped.positions()[:, :2]
+    valid = np.flatnonzero(mask)
+    for index in np.roll(valid, -(len(valid) // 2))[:200].tolist():
+        expected = maps.decode(torch.tensor([index]), views)[0]
+        if np.linalg.norm(particles - expected[:2], axis=1).min() < 0.9 * SimConfig().grasp_radius:
+            break
+    else:
+        pytest.fail("no valid pick near a particle")
     obs, reward, terminated, truncated, info = env.step(index)
     np.testing.assert_allclose(info["world_action"], expected)
     assert info["grasped"]
