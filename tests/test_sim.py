@@ -72,10 +72,13 @@ def test_hanging_strain(spacing):
     assert sim.positions()[0, :, 2].min() > 0.0, "a 0.5 m towel hung 0.8 m up must not touch the table"
 
 
-def nearest_held_distance(garment, sim):
+def held_and_tethers(garment, sim):
+    """Cloth 0's held particles, each particle's straight rest distance to the nearest of them,
+    and its tether length."""
     held = np.flatnonzero(sim.grip.to_numpy()[0] >= 0)
     r = garment.rest_positions
-    return np.linalg.norm(r[:, None] - r[held][None], axis=2).min(axis=1), sim.anchor_dist.to_numpy()[0]
+    straight = np.linalg.norm(r[:, None] - r[held][None], axis=2).min(axis=1)
+    return held, straight, sim.anchor_dist.to_numpy()[0]
 
 
 def test_tethers_are_rest_surface_distances(towel, towel_sim):
@@ -83,7 +86,7 @@ def test_tethers_are_rest_surface_distances(towel, towel_sim):
     sim = towel_sim
     sim.reset()
     assert sim.grasp(0, towel.rest_positions[[len(towel.rest_positions) // 3], :2])[0] >= 1
-    straight, tether = nearest_held_distance(towel, sim)
+    _, straight, tether = held_and_tethers(towel, sim)
     np.testing.assert_allclose(tether, straight, rtol=1e-5, atol=1e-6)
     sim.release(0)
     # pants held at the right leg's hem: a path to the left leg goes round the crotch, the corner
@@ -93,11 +96,10 @@ def test_tethers_are_rest_surface_distances(towel, towel_sim):
     r = pants.rest_positions
     hem = int(np.argmin(r[:, 1] - 0.1 * r[:, 0]))          # the right leg's hem, outer corner
     assert sim.grasp(0, r[[hem], :2])[0] >= 1
-    straight, tether = nearest_held_distance(pants, sim)
+    held, straight, tether = held_and_tethers(pants, sim)
     assert (tether >= straight - 1e-5).all(), "a tether shorter than the rest pose allows"
     crotch = int(np.argmin(np.where(np.abs(r[:, 0]) < 0.5 * COARSE, r[:, 1], np.inf)))
     left = (r[:, 0] < r[crotch, 0] - 2 * COARSE) & (r[:, 1] < r[crotch, 1] - 2 * COARSE)
-    held = np.flatnonzero(sim.grip.to_numpy()[0] >= 0)
     around = (np.linalg.norm(r[left] - r[crotch], axis=1)
               + np.linalg.norm(r[held] - r[crotch], axis=1).min())
     assert left.sum() > 10 and (tether[left] >= around - 1e-4).all()
