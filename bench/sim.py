@@ -7,15 +7,16 @@
 Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
 self-collision on. Then `hang_*` rows: the largest edge strain of a towel held at a corner and a
 shirt held at a sleeve cuff for 2 s, at several particle spacings. Then `place_*` rows: how far the
-grasped point ends from where the gripper put it, over random pick-and-places.
+grasped point ends from where the gripper put it, over random pick-and-places, and in how many of
+them a neighbour list overflowed (contacts missed; should be 0).
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
   constraint stage (serial sweeps, best of 3), next to a bare serial Gauss-Seidel distance loop in
   Taichi over the same constraints in the same run, in mesh order and in colour order.
 - `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
   self-collision off) divided by their wall time.
-- `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, release, settle)
-  from the flat cloth, the mean over three directions.
+- `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, hold, release,
+  settle) from the flat cloth, the mean over three directions.
 - With --envs B: `speedup_same_action` is the throughput of B cloths in one simulator over one
   cloth's when all do the same action (parallel scaling); `speedup_varied_actions` when picks and
   places differ by up to 5 cm (the slowest cloth sets the pace).
@@ -117,7 +118,7 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     plain_wall = time_frames(plain, frames)
     updates = plain.n_constraints * config.substeps * config.iterations * frames
 
-    # one full pick-and-place from the flat garment: lift 0.25 m, move 0.3 m, lower, release,
+    # one full pick-and-place from the flat garment: lift 0.25 m, move 0.3 m, lower, hold, release,
     # settle; the mean over three pick points, each in its own direction
     pick_and_place(sim, np.array([pick]), np.array([place]))  # compile and warm up
     walls, frames_taken = [], []
@@ -193,7 +194,7 @@ def placement_rows(cases: int = 16) -> list[dict]:
         g = make_garment(category, seed=0, spacing=spacing)
         sim = ClothSim(g, batch=1, config=SimConfig())
         rng = np.random.default_rng(0)
-        errors = []
+        errors, overflows = [], 0
         for _ in range(cases):
             sim.reset()
             pick = g.rest_positions[rng.integers(g.n_particles), :2].astype(np.float64)
@@ -206,11 +207,13 @@ def placement_rows(cases: int = 16) -> list[dict]:
             pick_and_place(sim, pick[None], place[None])
             moved = sim.positions()[0, held].mean(axis=0) - start
             errors.append(float(np.linalg.norm(moved[:2] - (place - pick))))
+            overflows += int(sim.neighbor_overflows()[0])
         errors = np.array(errors)
         rows.append({"scene": f"place_{category}", "spacing": spacing, "cases": cases,
                      "placement_error_cm_median": round(100 * float(np.median(errors)), 1),
                      "placement_error_cm_max": round(100 * float(errors.max()), 1),
-                     "within_2cm": int((errors < 0.02).sum())})
+                     "within_2cm": int((errors < 0.02).sum()),
+                     "neighbor_overflows": overflows})
     return rows
 
 
@@ -227,7 +230,7 @@ def main():
     config = SimConfig()
     square = make_square(side=0.5, n=64)
     rows = []
-    # lift 0.25 m, move 0.3 m, lower, release, settle
+    # lift 0.25 m, move 0.3 m, lower, hold, release, settle
     rows.append(bench_scene("square64", square, config, args.envs, arch, np.array([0.15, 0.0]),
                             np.array([-0.15, 0.0])))
     rows.append(bench_scene("shirt", make_garment("shirt"), config, args.envs, arch, np.array([0.2, 0.05]),

@@ -5,8 +5,9 @@
     python -m taichi_cloth.demo --category pants --no-self-collision      # see layers pass through
     python -m taichi_cloth.demo --gui                                     # live in Taichi's GGUI
 
-Every physical parameter of `SimConfig` is a flag (`--help` lists them), so a student can change
-one and see what it does. Outputs go to `outputs/demo_<category>.{png,mp4}`.
+Every physical parameter of `SimConfig` and every setting of the pick-and-place (`PickPlaceConfig`:
+heights, speeds, the pause before the release) is a flag (`--help` lists them), so a student can
+change one and see what it does. Outputs go to `outputs/demo_<category>.{png,mp4}`.
 """
 import argparse
 import dataclasses
@@ -30,10 +31,13 @@ def field_comments(cls) -> dict[str, str]:
     return {m.group(1): m.group(2) for m in map(pattern.match, inspect.getsource(cls).splitlines()) if m}
 
 
-def add_config_flags(parser: argparse.ArgumentParser, cls, prefix: str = "") -> None:
-    """One flag per dataclass field, typed and defaulted from the field, its comment as help."""
+def add_config_flags(parser: argparse.ArgumentParser, cls, prefix: str = "",
+                     skip: tuple[str, ...] = ()) -> None:
+    """One flag per dataclass field but `skip`, typed and defaulted from the field, its comment as help."""
     comments = field_comments(cls)
     for field in dataclasses.fields(cls):
+        if field.name in skip:
+            continue
         flag = "--" + prefix + field.name.replace("_", "-")
         help_text = comments.get(field.name, "") + " (default: %(default)s)"
         if field.type in (bool, "bool"):
@@ -43,12 +47,15 @@ def add_config_flags(parser: argparse.ArgumentParser, cls, prefix: str = "") -> 
             parser.add_argument(flag, type=type(field.default), default=field.default, help=help_text)
 
 
-def config_from_args(args: argparse.Namespace, cls, prefix: str = ""):
-    return cls(**{f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls)})
+def config_from_args(args: argparse.Namespace, cls, prefix: str = "", skip: tuple[str, ...] = ()):
+    """The dataclass from its flags; the `skip` fields keep their defaults."""
+    return cls(**{f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls)
+                  if f.name not in skip})
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--category", default="shirt", choices=CATEGORIES)
     parser.add_argument("--seed", type=int, default=0, help="garment proportions")
     parser.add_argument("--spacing", type=float, default=0.015, help="particle spacing, m")
@@ -57,10 +64,15 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="outputs", help="folder for the PNG strip and the MP4")
     parser.add_argument("--gui", action="store_true", help="show the simulation live in GGUI")
     add_config_flags(parser, SimConfig)
+    add_config_flags(parser, PickPlaceConfig, skip=("gripper",))  # the demo uses gripper 0
     args = parser.parse_args(argv)
 
+    try:
+        config = config_from_args(args, SimConfig)
+        pick_place = config_from_args(args, PickPlaceConfig, skip=("gripper",))
+    except ValueError as error:  # a flag out of range: say which, without a traceback
+        parser.error(str(error))
     init_taichi(args.arch, offline_cache=True)
-    config = config_from_args(args, SimConfig)
     garment = make_garment(args.category, seed=args.seed, spacing=args.spacing)
     sim = ClothSim(garment, batch=1, config=config)
     renderer = Renderer(garment.faces, garment.n_particles, batch=1, resolution=args.resolution,
@@ -94,13 +106,13 @@ def main(argv=None) -> None:
         sim.step()
         show("drop")
     strip.append(frames[-1])
-    # 2. grasp 5 cm in from the rightmost point, lift, carry to the left, lower, release
+    # 2. grasp 5 cm in from the rightmost point, lift, carry to the left, lower, hold, release
     positions = sim.positions()[0]
     pick = positions[np.argmax(positions[:, 0]), :2] - np.array([0.05, 0.0])
     place = np.array([-0.15, 0.05])
     if sim.grasp(0, pick[None])[0] == 0:
         raise SystemExit(f"the gripper found no cloth at {pick}; try another --seed")
-    path = gripper_path(sim.gripper_positions()[0, 0], place, PickPlaceConfig(), config.frame_dt)
+    path = gripper_path(sim.gripper_positions()[0, 0], place, pick_place, config.frame_dt)
     for k, target in enumerate(path):
         sim.move_gripper(0, target[None])
         sim.step()
@@ -109,7 +121,7 @@ def main(argv=None) -> None:
             strip.append(frames[-1])
     strip.append(frames[-1])
     sim.release(0)
-    for _ in range(90):
+    for _ in range(pick_place.max_settle_frames):
         sim.step()
         show("settle")
     strip.append(frames[-1])

@@ -1,4 +1,4 @@
-"""The pick-and-place primitive: grasp, lift, carry, lower, release, settle, for B cloths at once.
+"""The pick-and-place primitive: grasp, lift, carry, lower, hold, release, settle, for B cloths at once.
 
 The gripper is kinematic: approaching and retreating cost no simulation, so the simulated part
 starts with the grasp. Each cloth follows its own schedule and stops stepping once it has
@@ -13,13 +13,21 @@ from .sim import ClothSim
 
 @dataclass(frozen=True)
 class PickPlaceConfig:
-    """Heights and speeds of the primitive (the gripper eases in and out of every segment)."""
+    """Heights and speeds of the primitive (the gripper eases in and out of every segment).
+
+    Opening at once, 4 cm up, lets the cloth piled round the grasped point shove it a few
+    centimetres as the pile relaxes (`bench/sim.py` place_* rows; the reference opens 8 cm above the
+    pile). `place_height=0.012, hold_frames=20` (down to one thickness, then still for 1/3 s) lands
+    it a median 1.6 cm away on the default shirt instead of 4.9 cm, at about 1.5x the wall time
+    per action; pressing the pile fills neighbour lists to 140 entries, so it needs
+    `SimConfig(max_neighbors=192)`. Not the default yet (README, Known limitations)."""
     lift_height: float = 0.25      # m above the table while carrying
-    place_height: float = 0.04     # m above the table where the gripper opens (reference: 0.08)
+    place_height: float = 0.04     # m above the table where the gripper opens, >= the cloth thickness
     lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)
     move_speed: float = 0.3        # m/s, mean horizontal speed while carrying
     max_settle_frames: int = 90    # frames of settling at most after the release
     gripper: int = 0               # which gripper of the simulator does the work
+    hold_frames: int = 0           # frames the gripper stays still before it opens, while the pile settles
 
     def __post_init__(self):
         if not (0 <= self.place_height < self.lift_height):
@@ -29,6 +37,9 @@ class PickPlaceConfig:
             raise ValueError(f"speeds must be > 0, got lift {self.lift_speed}, move {self.move_speed}")
         if self.max_settle_frames < 0:
             raise ValueError(f"max_settle_frames must be >= 0, got {self.max_settle_frames}")
+        if isinstance(self.hold_frames, bool) or not (isinstance(self.hold_frames, (int, np.integer))
+                                                      and self.hold_frames >= 0):
+            raise ValueError(f"hold_frames must be an integer >= 0, got {self.hold_frames!r}")
 
 
 def smoothstep(t: np.ndarray) -> np.ndarray:
@@ -47,13 +58,14 @@ def segment(a: np.ndarray, b: np.ndarray, speed: float, frame_dt: float) -> np.n
 
 def gripper_path(start: np.ndarray, place_xy: np.ndarray, config: PickPlaceConfig,
                  frame_dt: float) -> np.ndarray:
-    """Waypoints per frame (T, 3) from the grasp point: up, across, down."""
+    """Waypoints per frame (T, 3) from the grasp point: up, across, down, then still."""
     lift_top = np.array([start[0], start[1], max(config.lift_height, start[2])])
     above_place = np.array([place_xy[0], place_xy[1], lift_top[2]])
     lowered = np.array([place_xy[0], place_xy[1], config.place_height])
     return np.concatenate([segment(start, lift_top, config.lift_speed, frame_dt),
                            segment(lift_top, above_place, config.move_speed, frame_dt),
-                           segment(above_place, lowered, config.lift_speed, frame_dt)])
+                           segment(above_place, lowered, config.lift_speed, frame_dt),
+                           np.repeat(lowered[None], config.hold_frames, axis=0)])
 
 
 def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
@@ -71,6 +83,10 @@ def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
             raise ValueError(f"{name} must have shape ({B}, 2), got {points.shape}")
         if not np.isfinite(points).all():
             raise ValueError(f"{name} contain NaN or inf")
+    if config.place_height < sim.config.thickness:
+        raise ValueError(f"place_height {config.place_height} m is below the cloth thickness "
+                         f"{sim.config.thickness} m: the gripper would push the particles it holds "
+                         "(up to a thickness below it) under the table; raise place_height")
     envs = sim.env_mask(envs)
     g = config.gripper
     grasped = sim.grasp(g, picks, envs) > 0

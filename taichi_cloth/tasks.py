@@ -78,9 +78,12 @@ class TaskSet:
 
     @property
     def sim_config(self) -> SimConfig:
-        """The simulator settings the tasks were settled with."""
+        """The simulator settings the tasks were settled with, but at least today's neighbour-list
+        capacity (a capacity changes no result unless a list overflows, where it misses contacts)."""
         names = {f.name for f in fields(SimConfig)}
-        return SimConfig(**{k: v for k, v in self.meta["sim_config"].items() if k in names})
+        stored = {k: v for k, v in self.meta["sim_config"].items() if k in names}
+        stored["max_neighbors"] = max(stored.get("max_neighbors", 0), SimConfig().max_neighbors)
+        return SimConfig(**stored)
 
     def save(self, path: str | Path) -> None:
         """Write atomically (a temporary file renamed into place): a crash never leaves half a file."""

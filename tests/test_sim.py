@@ -180,7 +180,13 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     assert sim.grasp(0, pick)[0] >= 1
     held = sim.grip.to_numpy()[0] == 0
     start = sim.positions()[0, held].mean(axis=0)
-    path = gripper_path(sim.gripper_positions()[0, 0], place[0], PickPlaceConfig(), CFG.frame_dt)
+    config = PickPlaceConfig()
+    path = gripper_path(sim.gripper_positions()[0, 0], place[0], config, CFG.frame_dt)
+    np.testing.assert_allclose(path[-1], [place[0, 0], place[0, 1], config.place_height])
+    holding = gripper_path(sim.gripper_positions()[0, 0], place[0], PickPlaceConfig(hold_frames=5),
+                           CFG.frame_dt)
+    np.testing.assert_allclose(holding[-6:], np.tile(path[-1], (6, 1)))  # arrives, then holds still
+    assert len(holding) == len(path) + 5
     for target in path:
         sim.move_gripper(0, target[None])
         sim.step()
@@ -189,21 +195,20 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     np.testing.assert_allclose(offset[:2], place[0] - pick[0], atol=1e-3)
     sim.release(0)
     assert sim.settle(max_frames=90)[0] < 90, "the placed towel did not come to rest"
-    # ... then the pinched fold springs open and the point moves: issue 2 asks for 2 cm, which is
-    # not met in general (`bench/sim.py` place_towel: median 2.2 cm, up to 11 cm; README)
+    # ... then the cloth piled round it relaxes and may shove it (`bench/sim.py` place_* rows)
     error = np.linalg.norm((sim.positions()[0, held].mean(axis=0) - start)[:2] - (place[0] - pick[0]))
     print(f"placed point off by {error * 100:.1f} cm after settling")
-    assert error < 0.05
+    assert error < 0.02
 
 
 def test_neighbour_search_does_not_change_the_physics():
     """Contacts are resolved in index order, and the lists are rebuilt before a pair in contact
     can be missing from them, so when and how far the lists reach should change nothing: margins
-    0.7 and 3 rebuild them at very different times and give the same positions bit for bit. A
+    0.7 and 2.5 rebuild them at very different times and give the same positions bit for bit. A
     contact missed by either would show here."""
     garment = make_garment("shirt", seed=2, spacing=COARSE)
     results, rebuilds = [], []
-    for margin in (0.7, 3.0):
+    for margin in (0.7, 2.5):
         sim = ClothSim(garment, batch=1, config=SimConfig(neighbor_margin=margin))
         for pick, place in (([0.0, 0.0], [0.1, 0.1]), ([0.05, -0.05], [-0.1, 0.05])):
             assert pick_and_place(sim, np.array([pick]), np.array([place]))["grasped"][0]
@@ -331,6 +336,8 @@ def test_bad_inputs(towel, towel_sim):
         pick_and_place(sim, np.zeros((1, 3)), np.zeros((1, 2)))
     with pytest.raises(ValueError, match="places"):
         pick_and_place(sim, np.zeros((1, 2)), np.full((1, 2), np.inf))
+    with pytest.raises(ValueError, match="below the cloth thickness"):
+        pick_and_place(sim, np.zeros((1, 2)), np.zeros((1, 2)), PickPlaceConfig(place_height=0.005))
     assert (sim.grip.to_numpy() == -1).all(), "a refused call must not hold anything"
     np.testing.assert_array_equal(sim.positions(), before)
     for bad in ({"substeps": 0}, {"thickness": 0.0}, {"damping": -1.0}, {"max_grippers": 0}):
@@ -340,6 +347,9 @@ def test_bad_inputs(towel, towel_sim):
         PickPlaceConfig(place_height=0.3)
     with pytest.raises(ValueError, match="speeds"):
         PickPlaceConfig(move_speed=0.0)
+    for bad in (-1, 2.5):
+        with pytest.raises(ValueError, match="hold_frames"):
+            PickPlaceConfig(hold_frames=bad)
 
 
 def test_render_mask_matches_coverage():
@@ -365,3 +375,11 @@ def test_flat_garment_coverage_is_one(category):
     c, s = np.cos(0.7), np.sin(0.7)
     x = garment.rest_positions @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]], np.float32) + [0.1, -0.08, 0]
     assert renderer.coverage(x, area)[0] == pytest.approx(1.0, abs=0.01)
+
+
+def test_demo_refuses_out_of_range_flags(capsys):
+    from taichi_cloth import demo
+    for flags, message in ((["--hold-frames", "-1"], "hold_frames"), (["--substeps", "0"], "substeps")):
+        with pytest.raises(SystemExit) as exit_info:
+            demo.main(flags)
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err

@@ -9,6 +9,7 @@ import pytest
 
 from taichi_cloth.garments import make_garment
 from taichi_cloth.render import WORKSPACE, Renderer, flat_area
+from taichi_cloth.sim import SimConfig
 from taichi_cloth.tasks import (GARMENT_SEED, KIND_EASY, KIND_HARD, MAX_COVERAGE, MAX_HEIGHT, VIEW_MARGIN, TaskSet,
                                 from_units, generate_tasks, load_tasks, to_units)
 
@@ -63,6 +64,10 @@ def test_save_load_round_trip(tmp_path, tasks, garment):
     assert loaded.sim_config == tasks.sim_config
     assert loaded.meta["category"] == "towel" and loaded.meta["seed"] == 5
     assert not (tmp_path / "towel.npz.tmp").exists()
+    # an old file's small neighbour-list capacity is raised to today's; its physics is kept
+    small = {**tasks.meta["sim_config"], "max_neighbors": 8, "thickness": 0.01}
+    old = load_tasks(_rewrite(path, tmp_path / "old.npz", sim_config=small), "towel").sim_config
+    assert old.max_neighbors == SimConfig().max_neighbors > 8 and old.thickness == 0.01
 
 
 def test_storage_grid_is_fine_and_exact():
