@@ -25,6 +25,9 @@ from .render import Renderer, flat_area
 from .sim import ClothSim, SimConfig, init_taichi
 
 
+NOT_FLAGS = ("gripper",)  # PickPlaceConfig fields the demo fixes: it uses gripper 0
+
+
 def field_comments(cls) -> dict[str, str]:
     """The comment after each field of a dataclass's source: `name: type = default  # comment`."""
     pattern = re.compile(r"^\s+(\w+): [\w.]+ = [^#]+#\s*(.+)$")
@@ -64,12 +67,12 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="outputs", help="folder for the PNG strip and the MP4")
     parser.add_argument("--gui", action="store_true", help="show the simulation live in GGUI")
     add_config_flags(parser, SimConfig)
-    add_config_flags(parser, PickPlaceConfig, skip=("gripper",))  # the demo uses gripper 0
+    add_config_flags(parser, PickPlaceConfig, skip=NOT_FLAGS)
     args = parser.parse_args(argv)
 
     try:
         config = config_from_args(args, SimConfig)
-        pick_place = config_from_args(args, PickPlaceConfig, skip=("gripper",))
+        pick_place = config_from_args(args, PickPlaceConfig, skip=NOT_FLAGS)
     except ValueError as error:  # a flag out of range: say which, without a traceback
         parser.error(str(error))
     init_taichi(args.arch, offline_cache=True)

@@ -102,10 +102,7 @@ class _Episodes:
         self.max_steps, self.reward_variant = int(max_steps), reward
         self.pick_place = pick_place
         self.sim_config = self.tasks.sim_config if sim_config is None else sim_config
-        if pick_place.place_height < self.sim_config.thickness:
-            raise ValueError(f"place_height {pick_place.place_height} m is below the cloth thickness "
-                             f"{self.sim_config.thickness} m: the gripper would push the particles it "
-                             "holds under the table; raise place_height")
+        pick_place.check_fits(self.sim_config)  # at construction, not at the first step
         self.workspace = float(self.tasks.meta.get("workspace", 1.44))
         self.sim = ClothSim(garment, batch, self.sim_config)
         colour = CATEGORY_COLOURS.get(garment.category, CATEGORY_COLOURS["shirt"])

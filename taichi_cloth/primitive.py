@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .sim import ClothSim
+from .sim import ClothSim, SimConfig
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,14 @@ class PickPlaceConfig:
         if isinstance(self.hold_frames, bool) or not (isinstance(self.hold_frames, (int, np.integer))
                                                       and self.hold_frames >= 0):
             raise ValueError(f"hold_frames must be an integer >= 0, got {self.hold_frames!r}")
+
+    def check_fits(self, sim_config: SimConfig) -> None:
+        """The gripper holds particles up to one thickness below itself: opening lower than that
+        would have pushed them under the table."""
+        if self.place_height < sim_config.thickness:
+            raise ValueError(f"place_height {self.place_height} m is below the cloth thickness "
+                             f"{sim_config.thickness} m: the gripper would push the particles it holds "
+                             "(up to a thickness below it) under the table; raise place_height")
 
 
 def smoothstep(t: np.ndarray) -> np.ndarray:
@@ -83,10 +91,7 @@ def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
             raise ValueError(f"{name} must have shape ({B}, 2), got {points.shape}")
         if not np.isfinite(points).all():
             raise ValueError(f"{name} contain NaN or inf")
-    if config.place_height < sim.config.thickness:
-        raise ValueError(f"place_height {config.place_height} m is below the cloth thickness "
-                         f"{sim.config.thickness} m: the gripper would push the particles it holds "
-                         "(up to a thickness below it) under the table; raise place_height")
+    config.check_fits(sim.config)
     envs = sim.env_mask(envs)
     g = config.gripper
     grasped = sim.grasp(g, picks, envs) > 0

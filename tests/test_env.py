@@ -136,6 +136,10 @@ def test_bad_construction(tasks, tmp_path):
         ClothUnfoldEnv(category="shirt", tasks=tasks)
     with pytest.raises(ValueError, match="reward must be one of"):
         ClothUnfoldEnv(category="towel", tasks=tasks, reward="sparse")
+    with pytest.raises(ValueError, match="place_height 0.005 m is below the cloth thickness"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, place_height=0.005)
+    with pytest.raises(ValueError, match="hold_frames must be an integer"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, hold_frames=-1)
     with pytest.raises(FileNotFoundError, match="python -m taichi_cloth.tasks"):
         ClothUnfoldEnv(category="towel", tasks=tmp_path / "none.npz")
     with pytest.raises(RuntimeError, match="reset"):
