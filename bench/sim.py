@@ -16,10 +16,11 @@ them a neighbour list overflowed (contacts missed; should be 0).
 - `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
   self-collision off) divided by their wall time.
 - `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, hold, release,
-  settle) from the flat cloth, the mean over three directions.
+  settle) from the flat cloth, the mean over three directions of the best of three runs each.
 - With --envs B: `speedup_same_action` is the throughput of B cloths in one simulator over one
   cloth's when all do the same action (parallel scaling); `speedup_varied_actions` when picks and
-  places differ by up to 5 cm (the slowest cloth sets the pace).
+  places differ by up to 5 cm (the slowest cloth sets the pace); best of three runs, like the one
+  cloth it is compared with.
 """
 import argparse
 import json
@@ -32,6 +33,8 @@ import taichi as ti
 from taichi_cloth.garments import make_garment, make_square
 from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, init_taichi
+
+REPEATS = 3  # timed runs of each pick-and-place; the best one counts
 
 
 def best_of_three(run) -> float:
@@ -108,6 +111,18 @@ def time_frames(sim: ClothSim, frames: int) -> float:
     return time.perf_counter() - start
 
 
+def best_pick_place(sim: ClothSim, picks, places) -> tuple[float, dict]:
+    """One pick-and-place of every cloth from the rest pose, timed `REPEATS` times: (the shortest
+    wall time in s, the result of the last run)."""
+    walls = []
+    for _ in range(REPEATS):
+        sim.reset()
+        start = time.perf_counter()
+        result = pick_and_place(sim, picks, places)
+        walls.append(time.perf_counter() - start)
+    return min(walls), result
+
+
 def bench_scene(name, garment, config, envs, arch, pick, place):
     sim = ClothSim(garment, batch=1, config=config)
     sim.reset(dropped(garment))
@@ -119,16 +134,15 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     updates = plain.n_constraints * config.substeps * config.iterations * frames
 
     # one full pick-and-place from the flat garment: lift 0.25 m, move 0.3 m, lower, hold, release,
-    # settle; the mean over three pick points, each in its own direction
+    # settle; three pick points, each in its own direction (best of REPEATS: other load on the
+    # machine only ever adds time)
     pick_and_place(sim, np.array([pick]), np.array([place]))  # compile and warm up
     walls, frames_taken = [], []
     for angle in (0.0, 2.1, 4.2):
         c, s = np.cos(angle), np.sin(angle)
         turn = np.array([[c, -s], [s, c]])
-        sim.reset()
-        start = time.perf_counter()
-        result = pick_and_place(sim, (turn @ pick)[None], (turn @ place)[None])
-        walls.append(time.perf_counter() - start)
+        wall, result = best_pick_place(sim, (turn @ pick)[None], (turn @ place)[None])
+        walls.append(wall)
         frames_taken.append(int(result["frames"][0]))
     pick_place_wall = float(np.mean(walls))
     row = {
@@ -152,10 +166,7 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         varied = (pick + rng.uniform(-0.05, 0.05, (envs, 2)), place + rng.uniform(-0.05, 0.05, (envs, 2)))
         pick_and_place(batch, *same)  # compile
         for label, (picks, places) in (("same_action", same), ("varied_actions", varied)):
-            batch.reset()
-            start = time.perf_counter()
-            pick_and_place(batch, picks, places)
-            rate = envs / (time.perf_counter() - start)
+            rate = envs / best_pick_place(batch, picks, places)[0]
             row[f"actions_per_s_{label}"] = rate
             row[f"speedup_{label}"] = rate * walls[0]  # versus one cloth alone, the same action
         row["envs"] = envs

@@ -18,9 +18,9 @@ class PickPlaceConfig:
     Opening at once, 4 cm up, lets the cloth piled round the grasped point shove it a few
     centimetres as the pile relaxes (`bench/sim.py` place_* rows; the reference opens 8 cm above the
     pile). `place_height=0.012, hold_frames=20` (down to one thickness, then still for 1/3 s) lands
-    it a median 1.6 cm away on the default shirt instead of 4.9 cm, at about 1.5x the wall time
-    per action; pressing the pile fills neighbour lists to 140 entries, so it needs
-    `SimConfig(max_neighbors=192)`. Not the default yet (README, Known limitations)."""
+    it a median 2.1 cm away on the default shirt instead of 4.6 cm, at about 1.5x the wall time
+    per action (pressing the pile fills neighbour lists to 140 entries, within the default capacity).
+    Not the default yet (README, Known limitations)."""
     lift_height: float = 0.25      # m above the table while carrying
     place_height: float = 0.04     # m above the table where the gripper opens, >= the cloth thickness
     lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)

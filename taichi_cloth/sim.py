@@ -5,7 +5,8 @@ One substep, in order (each stage is a `ti.func` with the equation it implements
     predict         v += g dt, damping, speed clamp, x* = x + v dt   (grasped particles follow their gripper)
     solve_distance  XPBD distance constraints: stretch on mesh edges, bending across adjacent triangles
     solve_tether    while held: each particle within its rest-surface distance of the nearest held one
-    self_collide    particle-particle repulsion with Coulomb friction, pairs from a spatial hash
+    self_collide    particle-particle repulsion with Coulomb friction for the pairs closer than the
+                    thickness when the sweep starts; candidate pairs from a spatial hash
     collide_ground  table contact with position-based Coulomb friction
     update_velocity v = (x* - x) / dt
 
@@ -51,8 +52,9 @@ class SimConfig:
     kinetic_friction: float = 0.6      # Coulomb mu_k against the table
     max_travel: float = 0.25           # largest motion per substep, as a fraction of `thickness`
     neighbor_margin: float = 1.5       # neighbour lists reach (1 + margin) thickness; rebuilt once used up
-    max_neighbors: int = 96            # neighbour list capacity per particle, serial solver: its pairs with
-                                       # higher indices (see neighbor_overflows)
+    max_neighbors: int = 192           # neighbour list capacity per particle, serial solver: its pairs with
+                                       # higher indices; at most 160 particles a thickness apart fit within
+                                       # the default neighbour radius (sphere packing; see neighbor_overflows)
     grasp_radius: float = 0.02         # m, gripper takes the particles within this xy radius
     max_grippers: int = 2              # grippers per cloth
     blowup_speed: float = 50.0         # m/s; a faster particle (or a NaN) raises ClothSimError
@@ -245,8 +247,12 @@ class ClothSim:
         # its lists.
         self.reference = int(np.argmin(np.linalg.norm(rest - rest.mean(axis=0), axis=1)))
         self.x_build = ti.Vector.field(3, ti.f32, shape=(B, N))  # positions when the lists were built
-        self.drift = ti.field(ti.f32, shape=B)                   # max_i |d_i - d_reference| since then
-        self.last_move = ti.field(ti.f32, shape=B)               # the same over the last substep
+        self.drift = ti.field(ti.f32, shape=B)  # max_i |d_i - d_reference| since then, measured before
+                                                # each contact sweep (1e9: no lists yet)
+        # The serial sweep takes as contacts the pairs closer than `thickness` when it starts (and
+        # resolves each with the positions as it finds them): a pair pushed together during the sweep
+        # waits for the next substep whether or not the lists hold it, so the lists change nothing.
+        self.x_sweep = ti.Vector.field(3, ti.f32, shape=(B, N))
         # When that bound runs out (a cloth swinging, folding or landing), a finer one: particles are
         # grouped into patches (squares of the rest pose; the back layer apart from the front layer
         # and the seam). A pair now in contact lies in two patches P, Q whose boxes are now within
@@ -301,7 +307,6 @@ class ClothSim:
             self.anchor: np.full((B, N), NO_GRIPPER, np.int32),
             self.drift: np.full(B, 1e9, np.float32),  # forces a neighbour search on the next substep
             self.overflow: np.zeros(B, np.int32),
-            self.last_move: np.zeros(B, np.float32),
         }
         self.frame_stats[envs] = (0.0, N, 0.0)  # not settled until a frame has been stepped
         for f, value in fresh.items():
@@ -731,18 +736,20 @@ class ClothSim:
         return found
 
     @ti.func
-    def contact_correction(self, b, i, j):
+    def contact_correction(self, b, i, j, start: ti.template()):
         """Push particles i and j (not within two mesh edges) apart to the distance `thickness`,
         with Coulomb friction on their tangential motion t in this substep: static (t removed)
         while |t| < mu depth, else t shrinks by mu depth; depth = the push distance.
+        A contact is a pair closer than `thickness` at the `start` positions (the sweep's).
         Returns the corrections (dx_i, dx_j)."""
+        h = self.config.thickness
         d = self.x[b, i] - self.x[b, j]
         dist2 = d.norm_sqr()
-        h = self.config.thickness
         di = ti.Vector([0.0, 0.0, 0.0])
         dj = ti.Vector([0.0, 0.0, 0.0])
         wi, wj = self.w[b, i], self.w[b, j]
-        if dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
+        touching = (start[b, i] - start[b, j]).norm_sqr() < h * h
+        if touching and dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
             dist = ti.sqrt(dist2)
             n = d / dist
             share_i, share_j = wi / (wi + wj), wj / (wi + wj)
@@ -762,7 +769,7 @@ class ClothSim:
         listed once, with one of its two particles)."""
         for k in range(self.neighbor_count[b, i]):
             j = self.neighbors[b, i, k]
-            di, dj = self.contact_correction(b, i, j)
+            di, dj = self.contact_correction(b, i, j, self.x_sweep)
             self.x[b, i] = self.x[b, i] + di
             self.x[b, j] = self.x[b, j] + dj
 
@@ -772,22 +779,31 @@ class ClothSim:
         total = ti.Vector([0.0, 0.0, 0.0])
         count = 0
         for k in range(self.neighbor_count[b, i]):
-            di, _ = self.contact_correction(b, i, self.neighbors[b, i, k])
+            di, _ = self.contact_correction(b, i, self.neighbors[b, i, k], self.x)  # x is fixed here
             if di.norm_sqr() > 0.0:
                 total += di
                 count += 1
         self.dx[b, i] = total / ti.max(count, 1)
 
     @ti.func
-    def reference_motion(self, b):
-        """The reference particle's motion in this substep and since the lists were built."""
+    def particle_drift(self, b, i):
+        """|d_i - d_reference|: particle i's displacement since the lists were built, relative to
+        the reference particle's."""
         r = self.reference
-        return self.x[b, r] - self.x_prev[b, r], self.x[b, r] - self.x_build[b, r]
+        return (self.x[b, i] - self.x_build[b, i] - (self.x[b, r] - self.x_build[b, r])).norm()
+
+    @ti.func
+    def measure_drift(self, b):
+        if self.drift[b] < 1e8:
+            largest = 0.0
+            for i in range(self.n_particles):
+                largest = ti.max(largest, self.particle_drift(b, i))
+            self.drift[b] = largest
 
     @ti.func
     def lists_expired(self, b):
-        """A pair may have closed the margin: 2 x (drift so far + one more substep)."""
-        return 2.0 * (self.drift[b] + self.last_move[b]) > self.config.neighbor_margin * self.config.thickness
+        """May a pair have closed the margin since the build (2 x the drift, measured now)?"""
+        return 2.0 * self.drift[b] > self.config.neighbor_margin * self.config.thickness
 
     @ti.func
     def patches_moved(self, b):
@@ -852,10 +868,8 @@ class ClothSim:
 
     @ti.func
     def update_velocity(self, b, i, dt):
-        """v = (x - x_prev) / dt; returns the particle's motion x - x_prev in this substep."""
-        move = self.x[b, i] - self.x_prev[b, i]
-        self.v[b, i] = move / dt
-        return move
+        """v = (x - x_prev) / dt."""
+        self.v[b, i] = (self.x[b, i] - self.x_prev[b, i]) / dt
 
     # ------------------------------------------------------ serial (CPU) frame
     @ti.kernel
@@ -879,21 +893,18 @@ class ClothSim:
                     for i in range(self.n_particles):
                         self.solve_tether(b, i)
                     if ti.static(self.config.self_collision):
+                        self.measure_drift(b)
                         if self.lists_expired(b):
                             if self.patches_moved(b):
                                 self.rebuild_neighbors(b)
                         for i in range(self.n_particles):
+                            self.x_sweep[b, i] = self.x[b, i]
+                        for i in range(self.n_particles):
                             self.self_collide_gs(b, i)
                     for i in range(self.n_particles):
                         self.collide_ground(b, i)
-                    move_ref, drift_ref = self.reference_motion(b)
-                    largest_move, largest_drift = 0.0, 0.0
                     for i in range(self.n_particles):
-                        move = self.update_velocity(b, i, dt)
-                        largest_move = ti.max(largest_move, (move - move_ref).norm())
-                        largest_drift = ti.max(largest_drift, (self.x[b, i] - self.x_build[b, i] - drift_ref).norm())
-                    self.last_move[b] = largest_move
-                    self.drift[b] = largest_drift
+                        self.update_velocity(b, i, dt)
             if first == 0:
                 self.end_frame(b, stats)
 
@@ -930,6 +941,12 @@ class ClothSim:
 
     @ti.kernel
     def _refresh_neighbors_all(self):
+        for b in range(self.batch):  # the drift, measured now (a max: the same in any order)
+            if self.active[b] and self.drift[b] < 1e8:
+                self.drift[b] = 0.0
+        for b, i in self.x:
+            if self.active[b] and self.drift[b] < 1e8:
+                ti.atomic_max(self.drift[b], self.particle_drift(b, i))
         for b in range(self.batch):
             self.rebuild[b] = 0
             if self.active[b] and self.lists_expired(b):
@@ -958,19 +975,12 @@ class ClothSim:
 
     @ti.kernel
     def _finish_substep(self):
-        for b in range(self.batch):
-            if self.active[b]:
-                self.last_move[b] = 0.0
-                self.drift[b] = 0.0
         for b, i in self.x:
             if self.active[b]:
                 self.collide_ground(b, i)
         for b, i in self.x:
             if self.active[b]:
-                move_ref, drift_ref = self.reference_motion(b)
-                move = self.update_velocity(b, i, self.config.dt)
-                ti.atomic_max(self.last_move[b], (move - move_ref).norm())
-                ti.atomic_max(self.drift[b], (self.x[b, i] - self.x_build[b, i] - drift_ref).norm())
+                self.update_velocity(b, i, self.config.dt)
 
     # ------------------------------------------------------------ measures
     def edge_strain(self) -> np.ndarray:
