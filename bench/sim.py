@@ -141,8 +141,8 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     for angle in (0.0, 2.1, 4.2):
         c, s = np.cos(angle), np.sin(angle)
         turn = np.array([[c, -s], [s, c]])
-        wall, result = best_pick_place(sim, (turn @ pick)[None], (turn @ place)[None])
-        walls.append(wall)
+        best, result = best_pick_place(sim, (turn @ pick)[None], (turn @ place)[None])
+        walls.append(best)
         frames_taken.append(int(result["frames"][0]))
     pick_place_wall = float(np.mean(walls))
     row = {
