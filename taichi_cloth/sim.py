@@ -736,20 +736,18 @@ class ClothSim:
         return found
 
     @ti.func
-    def contact_correction(self, b, i, j, start: ti.template()):
+    def contact_correction(self, b, i, j, in_contact):
         """Push particles i and j (not within two mesh edges) apart to the distance `thickness`,
         with Coulomb friction on their tangential motion t in this substep: static (t removed)
         while |t| < mu depth, else t shrinks by mu depth; depth = the push distance.
-        A contact is a pair closer than `thickness` at the `start` positions (the sweep's).
-        Returns the corrections (dx_i, dx_j)."""
-        h = self.config.thickness
+        `in_contact`: the sweep counts the pair as a contact. Returns the corrections (dx_i, dx_j)."""
         d = self.x[b, i] - self.x[b, j]
         dist2 = d.norm_sqr()
+        h = self.config.thickness
         di = ti.Vector([0.0, 0.0, 0.0])
         dj = ti.Vector([0.0, 0.0, 0.0])
         wi, wj = self.w[b, i], self.w[b, j]
-        touching = (start[b, i] - start[b, j]).norm_sqr() < h * h
-        if touching and dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
+        if in_contact and dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
             dist = ti.sqrt(dist2)
             n = d / dist
             share_i, share_j = wi / (wi + wj), wj / (wi + wj)
@@ -766,10 +764,13 @@ class ClothSim:
     @ti.func
     def self_collide_gs(self, b, i):
         """Gauss-Seidel: resolve each pair of particle i's neighbour list in place (each pair is
-        listed once, with one of its two particles)."""
+        listed once, with one of its two particles); a contact is a pair closer than `thickness`
+        where the sweep started (`x_sweep`)."""
+        h2 = self.config.thickness ** 2
         for k in range(self.neighbor_count[b, i]):
             j = self.neighbors[b, i, k]
-            di, dj = self.contact_correction(b, i, j, self.x_sweep)
+            in_contact = (self.x_sweep[b, i] - self.x_sweep[b, j]).norm_sqr() < h2
+            di, dj = self.contact_correction(b, i, j, in_contact)
             self.x[b, i] = self.x[b, i] + di
             self.x[b, j] = self.x[b, j] + dj
 
@@ -779,25 +780,29 @@ class ClothSim:
         total = ti.Vector([0.0, 0.0, 0.0])
         count = 0
         for k in range(self.neighbor_count[b, i]):
-            di, _ = self.contact_correction(b, i, self.neighbors[b, i, k], self.x)  # x is fixed here
+            di, _ = self.contact_correction(b, i, self.neighbors[b, i, k], True)  # x is fixed here
             if di.norm_sqr() > 0.0:
                 total += di
                 count += 1
         self.dx[b, i] = total / ti.max(count, 1)
 
     @ti.func
-    def particle_drift(self, b, i):
-        """|d_i - d_reference|: particle i's displacement since the lists were built, relative to
-        the reference particle's."""
-        r = self.reference
-        return (self.x[b, i] - self.x_build[b, i] - (self.x[b, r] - self.x_build[b, r])).norm()
+    def reference_shift(self, b):
+        """d_reference: the reference particle's displacement since the lists were built."""
+        return self.x[b, self.reference] - self.x_build[b, self.reference]
+
+    @ti.func
+    def particle_drift(self, b, i, shift):
+        """|d_i - d_reference| for particle i, given d_reference (`reference_shift`)."""
+        return (self.x[b, i] - self.x_build[b, i] - shift).norm()
 
     @ti.func
     def measure_drift(self, b):
         if self.drift[b] < 1e8:
+            shift = self.reference_shift(b)
             largest = 0.0
             for i in range(self.n_particles):
-                largest = ti.max(largest, self.particle_drift(b, i))
+                largest = ti.max(largest, self.particle_drift(b, i, shift))
             self.drift[b] = largest
 
     @ti.func
@@ -946,7 +951,7 @@ class ClothSim:
                 self.drift[b] = 0.0
         for b, i in self.x:
             if self.active[b] and self.drift[b] < 1e8:
-                ti.atomic_max(self.drift[b], self.particle_drift(b, i))
+                ti.atomic_max(self.drift[b], self.particle_drift(b, i, self.reference_shift(b)))
         for b in range(self.batch):
             self.rebuild[b] = 0
             if self.active[b] and self.lists_expired(b):

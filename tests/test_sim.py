@@ -215,9 +215,8 @@ def test_neighbour_search_does_not_change_the_physics():
     order, and the lists are rebuilt whenever a pair then in contact could be missing from them, so
     when and how far the lists reach should change nothing: margins 0.7 and 2.5 rebuild them at
     very different times (both with room in their lists) and give the same positions bit for bit.
-    A contact missed by either would
-    show here (the default shirt laid on itself: before contacts were fixed at the sweep's start,
-    the two margins ended apart)."""
+    A contact missed by either would show here (the default shirt laid on itself: before contacts
+    were fixed at the sweep's start, the two margins ended apart)."""
     garment = make_garment("shirt", seed=0)
     results, rebuilds = [], []
     for margin in (0.7, 2.5):
