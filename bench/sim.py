@@ -11,16 +11,18 @@ grasped point ends from where the gripper put it, over random pick-and-places, a
 them a neighbour list overflowed (contacts missed; should be 0).
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
-  constraint stage (serial sweeps, best of 3), next to a bare serial Gauss-Seidel distance loop in
-  Taichi over the same constraints in the same run, in mesh order and in colour order.
+  constraint stage (serial sweeps), next to a bare serial Gauss-Seidel distance loop in Taichi over
+  the same constraints, in mesh order and in colour order: the three are timed in turn, five
+  rounds (REPEATS), and each keeps its best round (a slow spell of the machine hits all three).
 - `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
   self-collision off) divided by their wall time.
 - `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, hold, release,
-  settle) from the flat cloth, the mean over three directions of the best of three runs each.
+  settle) from the flat cloth, the mean over three directions of the best of five runs each.
 - With --envs B: `speedup_same_action` is the throughput of B cloths in one simulator over one
   cloth's when all do the same action (parallel scaling); `speedup_varied_actions` when picks and
-  places differ by up to 5 cm (the slowest cloth sets the pace); best of three runs, like the one
-  cloth it is compared with.
+  places differ by up to 5 cm (the slowest cloth sets the pace), over one cloth doing those same
+  actions one after another (the first 4 of them, timed alone, stand for all B); best of five
+  runs throughout.
 """
 import argparse
 import json
@@ -34,23 +36,28 @@ from taichi_cloth.garments import make_garment, make_square
 from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, init_taichi
 
-REPEATS = 3  # timed runs of each pick-and-place; the best one counts
+REPEATS = 5  # timed runs of each measurement; the best one counts (other load only ever adds time)
 
 
-def best_of_three(run) -> float:
-    """The shortest wall time of three calls of `run`, s."""
-    times = []
-    for _ in range(3):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
+def best_walls(runs: dict) -> dict:
+    """Each entry, name: (prepare or None, run), is timed in turn for REPEATS rounds (prepare is
+    not timed); returns each one's best round, s. Taking turns makes a slow spell of the machine
+    hit every entry alike, so their ratios hold."""
+    best = dict.fromkeys(runs, float("inf"))
+    for _ in range(REPEATS):
+        for name, (prepare, run) in runs.items():
+            if prepare is not None:
+                prepare()
+            start = time.perf_counter()
+            run()
+            best[name] = min(best[name], time.perf_counter() - start)
+    return best
 
 
-def bare_gauss_seidel(garment, colored: bool, sweeps: int = 200) -> float:
-    """Constraint projections per second of the plainest serial distance loop (the baseline),
-    over the same constraints as the simulator, in mesh order or in the simulator's colour order
-    (consecutive constraints then share no particle, which lets the CPU overlap them)."""
+def bare_gauss_seidel(garment, colored: bool, sweeps: int = 200):
+    """The plainest serial distance loop (the baseline), over the same constraints as the
+    simulator, in mesh order or in the simulator's colour order (consecutive constraints then share
+    no particle, which lets the CPU overlap them). Returns (projections per call, the call)."""
     pairs = np.concatenate([garment.edges(), garment.bending_pairs()]).astype(np.int32)
     if colored:
         pairs = pairs[color_constraints(pairs, garment.n_particles)[0]]
@@ -76,7 +83,7 @@ def bare_gauss_seidel(garment, colored: bool, sweeps: int = 200) -> float:
                         x[j] = x[j] + corr
 
     sweep(1)
-    return len(pairs) * sweeps / best_of_three(lambda: sweep(sweeps))
+    return len(pairs) * sweeps, lambda: sweep(sweeps)
 
 
 @ti.data_oriented
@@ -91,11 +98,16 @@ class TimedSim(ClothSim):
                     self.solve_distance(0, c, self.config.dt, 0)
 
 
-def solver_rate(garment, config, sweeps: int = 300) -> float:
-    """Constraint projections per second of the simulator's own constraint stage, best of 3."""
+def constraint_rates(garment, config, sweeps: int = 300) -> dict:
+    """Projections per second of the simulator's own constraint stage and of the bare loops in
+    mesh and colour order, timed in turn for REPEATS rounds; each keeps its best round."""
     sim = TimedSim(garment, batch=1, config=config)
     sim.sweep_constraints(1)
-    return sim.n_constraints * sweeps / best_of_three(lambda: sim.sweep_constraints(sweeps))
+    runs = {"constraint_updates_per_s_per_core": (sim.n_constraints * sweeps, lambda: sim.sweep_constraints(sweeps)),
+            "bare_gauss_seidel_mesh_order": bare_gauss_seidel(garment, colored=False),
+            "bare_gauss_seidel_colour_order": bare_gauss_seidel(garment, colored=True)}
+    best = best_walls({name: (None, run) for name, (_, run) in runs.items()})
+    return {name: updates / best[name] for name, (updates, _) in runs.items()}
 
 
 def dropped(garment, height=0.3):
@@ -151,9 +163,7 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         "substeps": config.substeps, "iterations": config.iterations,
         "ms_per_frame": 1000 * wall / frames,
         "wall_s_per_sim_s": wall / (frames * config.frame_dt),
-        "constraint_updates_per_s_per_core": solver_rate(garment, config),
-        "bare_gauss_seidel_mesh_order": bare_gauss_seidel(garment, colored=False),
-        "bare_gauss_seidel_colour_order": bare_gauss_seidel(garment, colored=True),
+        **constraint_rates(garment, config),
         "frame_constraint_updates_per_s": updates / plain_wall,
         "pick_place_wall_s": pick_place_wall,
         "pick_place_wall_s_each": [round(w, 3) for w in walls],
@@ -165,12 +175,21 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         same = (np.tile(pick, (envs, 1)), np.tile(place, (envs, 1)))
         varied = (pick + rng.uniform(-0.05, 0.05, (envs, 2)), place + rng.uniform(-0.05, 0.05, (envs, 2)))
         pick_and_place(batch, *same)  # compile
-        for label, (picks, places) in (("same_action", same), ("varied_actions", varied)):
-            rate = envs / best_pick_place(batch, picks, places)[0]
-            row[f"actions_per_s_{label}"] = rate
-            row[f"speedup_{label}"] = rate * walls[0]  # versus one cloth alone, the same action
+        # versus one cloth alone: the same action, and the first varied actions one after another
+        runs = {"one_same": (sim.reset, lambda: pick_and_place(sim, same[0][:1], same[1][:1])),
+                "batch_same": (batch.reset, lambda: pick_and_place(batch, *same)),
+                "batch_varied": (batch.reset, lambda: pick_and_place(batch, *varied))}
+        alone = min(envs, 4)
+        for b in range(alone):
+            runs[f"one_varied_{b}"] = (sim.reset, lambda b=b: pick_and_place(sim, varied[0][b:b + 1], varied[1][b:b + 1]))
+        best = best_walls(runs)
+        one_varied = np.mean([best[f"one_varied_{b}"] for b in range(alone)])
+        row["actions_per_s_same_action"] = envs / best["batch_same"]
+        row["speedup_same_action"] = envs * best["one_same"] / best["batch_same"]
+        row["actions_per_s_varied_actions"] = envs / best["batch_varied"]
+        row["speedup_varied_actions"] = envs * one_varied / best["batch_varied"]
         row["envs"] = envs
-        row["actions_per_s_one_env"] = 1.0 / walls[0]
+        row["actions_per_s_one_env"] = 1.0 / best["one_same"]
     return row
 
 

@@ -221,6 +221,7 @@ class ClothSim:
         # grippers: position at the frame start and the target reached at the frame end
         self.gripper = ti.Vector.field(3, ti.f32, shape=(B, G))
         self.gripper_target = ti.Vector.field(3, ti.f32, shape=(B, G))
+        self.next_targets = np.zeros((B, G, 3), np.float32)  # set by move_gripper, read by the next frame kernel
         # per-cloth flags and reductions
         self.active = ti.field(ti.i32, shape=B)
         self.rebuild = ti.field(ti.i32, shape=B)        # parallel solver: lists rebuilt this substep
@@ -262,13 +263,17 @@ class ClothSim:
         cell = np.floor(rest[:, :2] / PATCH_SIZE).astype(np.int64)
         side = (np.asarray(garment.layer) == 0).astype(np.int64)
         _, patch = np.unique(np.stack([cell[:, 0], cell[:, 1], side], axis=1), axis=0, return_inverse=True)
+        patch = patch.reshape(-1)
         self.n_patches = P = int(patch.max()) + 1
-        self.patch = ti.field(ti.i32, shape=N)
-        self.patch.from_numpy(patch.reshape(-1).astype(np.int32))
+        # patch p's particles are members[start[p]:start[p+1]]: each box is gathered in registers
+        self.patch_members = ti.field(ti.i32, shape=N)
+        self.patch_members.from_numpy(np.argsort(patch, kind="stable").astype(np.int32))
+        self.patch_start = ti.field(ti.i32, shape=P + 1)
+        self.patch_start.from_numpy(np.searchsorted(np.sort(patch), np.arange(P + 1)).astype(np.int32))
         self.patch_lo = ti.Vector.field(3, ti.f32, shape=(B, P))  # box of the patch's positions
         self.patch_hi = ti.Vector.field(3, ti.f32, shape=(B, P))
-        self.shift_lo = ti.Vector.field(3, ti.f32, shape=(B, P))  # box of its displacements since the build
-        self.shift_hi = ti.Vector.field(3, ti.f32, shape=(B, P))
+        self.shift_centre = ti.Vector.field(3, ti.f32, shape=(B, P))  # m_P: centre of its box of
+        self.shift_radius = ti.field(ti.f32, shape=(B, P))            # displacements, rho_P: half diagonal
 
         self.w0.from_numpy(self.inv_mass0)
         self.pair.from_numpy(pairs)
@@ -309,6 +314,7 @@ class ClothSim:
             self.overflow: np.zeros(B, np.int32),
         }
         self.frame_stats[envs] = (0.0, N, 0.0)  # not settled until a frame has been stepped
+        self.next_targets[envs] = 0.0
         for f, value in fresh.items():
             if envs.all():
                 f.from_numpy(np.ascontiguousarray(value))
@@ -363,7 +369,7 @@ class ClothSim:
                              f"{int(np.flatnonzero(busy)[0])}: release it before grasping again")
         w = self.w.to_numpy()
         offsets = self.grip_offset.to_numpy()
-        gripper_pos, targets = self.gripper.to_numpy(), self.gripper_target.to_numpy()
+        gripper_pos, targets = self.gripper.to_numpy(), self.next_targets
         taken = np.zeros(self.batch, dtype=np.int64)
         for b in np.flatnonzero(envs):
             near = np.hypot(x[b, :, 0] - points[b, 0], x[b, :, 1] - points[b, 1]) < self.config.grasp_radius
@@ -404,12 +410,7 @@ class ClothSim:
             raise ValueError(f"gripper targets must have shape ({self.batch}, 3), got {targets.shape}")
         if not np.isfinite(targets).all():
             raise ValueError("gripper targets contain NaN or inf")
-        self._set_gripper_target(gripper, np.ascontiguousarray(targets))
-
-    @ti.kernel
-    def _set_gripper_target(self, gripper: ti.i32, targets: ti.types.ndarray()):
-        for b in range(self.batch):
-            self.gripper_target[b, gripper] = ti.Vector([targets[b, 0], targets[b, 1], targets[b, 2]])
+        self.next_targets[:, gripper] = targets  # no kernel launch here: the next frame's kernel copies them
 
     def gripper_positions(self) -> np.ndarray:
         """(B, G, 3) gripper positions at the end of the last frame (or where they grasped), m."""
@@ -506,9 +507,9 @@ class ClothSim:
             self.uploaded_active = mask
         for _ in range(frames):
             if self.solver == "serial":
-                self._frame_serial(self.frame_stats)
+                self._frame_serial(self.frame_stats, self.next_targets)
             else:
-                self._begin_frame()
+                self._begin_frame(self.next_targets)
                 self._frame_parallel()
                 self._end_frame(self.frame_stats)
             self._check()
@@ -553,8 +554,19 @@ class ClothSim:
                 f"{self.config.blowup_speed} m/s); lower frame_dt or raise substeps, and check the "
                 "inputs (gripper targets, initial positions)")
 
+    @ti.func
+    def begin_frame(self, b, targets: ti.template()):
+        """Cloth b's grippers take this frame's targets (B, G, 3), and its positions are kept as
+        the frame start."""
+        for g in range(self.config.max_grippers):
+            self.gripper_target[b, g] = ti.Vector([targets[b, g, 0], targets[b, g, 1], targets[b, g, 2]])
+        for i in range(self.n_particles):
+            self.x_frame[b, i] = self.x[b, i]
+
     @ti.kernel
-    def _begin_frame(self):
+    def _begin_frame(self, targets: ti.types.ndarray()):
+        for b, g in self.gripper_target:
+            self.gripper_target[b, g] = ti.Vector([targets[b, g, 0], targets[b, g, 1], targets[b, g, 2]])
         for b, i in self.x:
             self.x_frame[b, i] = self.x[b, i]
 
@@ -684,15 +696,16 @@ class ClothSim:
         for o in range(first, 27):
             off = ti.Vector([o // 9 - 1, o // 3 % 3 - 1, o % 3 - 1])  # lexicographic: o > 13 is after
             h = self.hash_cell(ci + off)
+            lowest = -1  # list only j > lowest (and j != i)
+            if ti.static(self.solver == "serial"):
+                if o == 13:
+                    lowest = i
             for k in range(self.cell_start[b, h], self.cell_start[b, h + 1]):
-                j = self.cell_entries[b, k]
-                listed = j != i
-                if ti.static(self.solver == "serial"):
-                    listed = j > i or o > 13
-                # nested ifs: each test runs only when the cheaper one before it passed
-                if listed:
-                    xj = self.cell_positions[b, k]
-                    if (xi - xj).norm_sqr() < r2:
+                # nested ifs: each test runs only when the cheaper one before it passed; the
+                # distance first, as most candidates fail it
+                if (xi - self.cell_positions[b, k]).norm_sqr() < r2:
+                    j = self.cell_entries[b, k]
+                    if j > lowest and j != i:
                         # the bucket may hold other cells' particles (hash collisions): take j only
                         # through its own cell, so no pair is listed twice
                         if all(self.cell_coords[b, k] == ci + off):
@@ -736,18 +749,18 @@ class ClothSim:
         return found
 
     @ti.func
-    def contact_correction(self, b, i, j, in_contact):
+    def contact_correction(self, b, i, j):
         """Push particles i and j (not within two mesh edges) apart to the distance `thickness`,
         with Coulomb friction on their tangential motion t in this substep: static (t removed)
         while |t| < mu depth, else t shrinks by mu depth; depth = the push distance.
-        `in_contact`: the sweep counts the pair as a contact. Returns the corrections (dx_i, dx_j)."""
+        Returns the corrections (dx_i, dx_j)."""
         d = self.x[b, i] - self.x[b, j]
         dist2 = d.norm_sqr()
         h = self.config.thickness
         di = ti.Vector([0.0, 0.0, 0.0])
         dj = ti.Vector([0.0, 0.0, 0.0])
         wi, wj = self.w[b, i], self.w[b, j]
-        if in_contact and dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
+        if dist2 < h * h and dist2 > 1e-12 and wi + wj > 0.0:
             dist = ti.sqrt(dist2)
             n = d / dist
             share_i, share_j = wi / (wi + wj), wj / (wi + wj)
@@ -767,12 +780,13 @@ class ClothSim:
         listed once, with one of its two particles); a contact is a pair closer than `thickness`
         where the sweep started (`x_sweep`)."""
         h2 = self.config.thickness ** 2
+        start = self.x_sweep[b, i]
         for k in range(self.neighbor_count[b, i]):
             j = self.neighbors[b, i, k]
-            in_contact = (self.x_sweep[b, i] - self.x_sweep[b, j]).norm_sqr() < h2
-            di, dj = self.contact_correction(b, i, j, in_contact)
-            self.x[b, i] = self.x[b, i] + di
-            self.x[b, j] = self.x[b, j] + dj
+            if (start - self.x_sweep[b, j]).norm_sqr() < h2:  # most listed pairs are not in contact
+                di, dj = self.contact_correction(b, i, j)
+                self.x[b, i] = self.x[b, i] + di
+                self.x[b, j] = self.x[b, j] + dj
 
     @ti.func
     def self_collide_gather(self, b, i):
@@ -780,7 +794,7 @@ class ClothSim:
         total = ti.Vector([0.0, 0.0, 0.0])
         count = 0
         for k in range(self.neighbor_count[b, i]):
-            di, _ = self.contact_correction(b, i, self.neighbors[b, i, k], True)  # x is fixed here
+            di, _ = self.contact_correction(b, i, self.neighbors[b, i, k])  # x is fixed here
             if di.norm_sqr() > 0.0:
                 total += di
                 count += 1
@@ -813,31 +827,28 @@ class ClothSim:
     @ti.func
     def patches_moved(self, b):
         """The patch bound: may some pair now in contact have moved by the margin since the build?"""
-        big = ti.Vector([1e9, 1e9, 1e9])
         for p in range(self.n_patches):
-            self.patch_lo[b, p], self.patch_hi[b, p] = big, -big
-            self.shift_lo[b, p], self.shift_hi[b, p] = big, -big
-        for i in range(self.n_particles):
-            p = self.patch[i]
-            x = self.x[b, i]
-            d = x - self.x_build[b, i]
-            self.patch_lo[b, p] = ti.min(self.patch_lo[b, p], x)
-            self.patch_hi[b, p] = ti.max(self.patch_hi[b, p], x)
-            self.shift_lo[b, p] = ti.min(self.shift_lo[b, p], d)
-            self.shift_hi[b, p] = ti.max(self.shift_hi[b, p], d)
+            lo = ti.Vector([1e9, 1e9, 1e9])
+            hi, shift_lo, shift_hi = -lo, lo, -lo
+            for k in range(self.patch_start[p], self.patch_start[p + 1]):
+                i = self.patch_members[k]
+                x = self.x[b, i]
+                d = x - self.x_build[b, i]
+                lo, hi = ti.min(lo, x), ti.max(hi, x)
+                shift_lo, shift_hi = ti.min(shift_lo, d), ti.max(shift_hi, d)
+            self.patch_lo[b, p], self.patch_hi[b, p] = lo, hi
+            self.shift_centre[b, p] = 0.5 * (shift_lo + shift_hi)
+            self.shift_radius[b, p] = 0.5 * (shift_hi - shift_lo).norm()
         h = self.config.thickness
         limit = self.config.neighbor_margin * h
         moved = self.drift[b] > 1e8  # never built (or state reset): rebuild
         for p in range(self.n_patches):
             if not moved:
-                centre_p = 0.5 * (self.shift_lo[b, p] + self.shift_hi[b, p])
-                rho_p = 0.5 * (self.shift_hi[b, p] - self.shift_lo[b, p]).norm()
                 for q in range(p, self.n_patches):
                     gap = ti.max(self.patch_lo[b, q] - self.patch_hi[b, p], self.patch_lo[b, p] - self.patch_hi[b, q], 0.0)
                     if gap.norm_sqr() < h * h:
-                        centre_q = 0.5 * (self.shift_lo[b, q] + self.shift_hi[b, q])
-                        rho_q = 0.5 * (self.shift_hi[b, q] - self.shift_lo[b, q]).norm()
-                        if rho_p + rho_q + (centre_p - centre_q).norm() > limit:
+                        rho = self.shift_radius[b, p] + self.shift_radius[b, q]
+                        if rho + (self.shift_centre[b, p] - self.shift_centre[b, q]).norm() > limit:
                             moved = True
                             break
         return moved
@@ -878,15 +889,14 @@ class ClothSim:
 
     # ------------------------------------------------------ serial (CPU) frame
     @ti.kernel
-    def _frame_serial(self, stats: ti.types.ndarray()):
+    def _frame_serial(self, stats: ti.types.ndarray(), targets: ti.types.ndarray()):
         """One frame: cloths in parallel, each cloth's substeps and sweeps serial (Gauss-Seidel)."""
         dt = self.config.dt
         # Taichi runs a parallel loop of a few iterations on one thread, so the loop spans
         # (cloth, particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
         for b, first in ti.ndrange(self.batch, self.n_particles):
             if first == 0:
-                for i in range(self.n_particles):
-                    self.x_frame[b, i] = self.x[b, i]
+                self.begin_frame(b, targets)
             if first == 0 and self.active[b]:
                 for s in range(self.config.substeps):
                     t = (s + 1.0) / self.config.substeps
@@ -897,18 +907,17 @@ class ClothSim:
                             self.solve_distance(b, c, dt, it)
                     for i in range(self.n_particles):
                         self.solve_tether(b, i)
+                        if ti.static(self.config.self_collision):
+                            self.x_sweep[b, i] = self.x[b, i]  # the self-collision sweep starts here
                     if ti.static(self.config.self_collision):
                         self.measure_drift(b)
                         if self.lists_expired(b):
                             if self.patches_moved(b):
                                 self.rebuild_neighbors(b)
                         for i in range(self.n_particles):
-                            self.x_sweep[b, i] = self.x[b, i]
-                        for i in range(self.n_particles):
                             self.self_collide_gs(b, i)
                     for i in range(self.n_particles):
                         self.collide_ground(b, i)
-                    for i in range(self.n_particles):
                         self.update_velocity(b, i, dt)
             if first == 0:
                 self.end_frame(b, stats)
