@@ -14,8 +14,9 @@ them a neighbour list overflowed (contacts missed; should be 0).
   constraint stage (serial sweeps), next to a bare serial Gauss-Seidel distance loop in Taichi over
   the same constraints, in mesh order and in colour order: the three are timed in turn, five
   rounds (REPEATS), and each keeps its best round (a slow spell of the machine hits all three).
+- `ms_per_frame`, `wall_s_per_sim_s`: 60 frames of the drop, best of five from the same start.
 - `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
-  self-collision off) divided by their wall time.
+  self-collision off, the same drop) divided by their wall time.
 - `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, hold, release,
   settle) from the flat cloth, the mean over three directions of the best of five runs each.
 - With --envs B: `speedup_same_action` is the throughput of B cloths in one simulator over one
@@ -103,7 +104,8 @@ def constraint_rates(garment, config, sweeps: int = 300) -> dict:
     mesh and colour order, timed in turn for REPEATS rounds; each keeps its best round."""
     sim = TimedSim(garment, batch=1, config=config)
     sim.sweep_constraints(1)
-    runs = {"constraint_updates_per_s_per_core": (sim.n_constraints * sweeps, lambda: sim.sweep_constraints(sweeps)),
+    runs = {"constraint_updates_per_s_per_core": (sim.n_constraints * sweeps,
+                                                  lambda: sim.sweep_constraints(sweeps)),
             "bare_gauss_seidel_mesh_order": bare_gauss_seidel(garment, colored=False),
             "bare_gauss_seidel_colour_order": bare_gauss_seidel(garment, colored=True)}
     best = best_walls({name: (None, run) for name, (_, run) in runs.items()})
@@ -116,11 +118,12 @@ def dropped(garment, height=0.3):
     return x
 
 
-def time_frames(sim: ClothSim, frames: int) -> float:
+def time_drop(sim: ClothSim, frames: int) -> float:
+    """Wall time of `frames` frames of the cloth dropped from 0.3 m, best of REPEATS, s."""
+    start_positions = dropped(sim.garment)
+    sim.reset(start_positions)
     sim.step(1)  # compile
-    start = time.perf_counter()
-    sim.step(frames)
-    return time.perf_counter() - start
+    return best_walls({"drop": (lambda: sim.reset(start_positions), lambda: sim.step(frames))})["drop"]
 
 
 def best_pick_place(sim: ClothSim, picks, places) -> tuple[float, dict]:
@@ -137,12 +140,10 @@ def best_pick_place(sim: ClothSim, picks, places) -> tuple[float, dict]:
 
 def bench_scene(name, garment, config, envs, arch, pick, place):
     sim = ClothSim(garment, batch=1, config=config)
-    sim.reset(dropped(garment))
     frames = 60
-    wall = time_frames(sim, frames)
+    drop_wall = time_drop(sim, frames)
     plain = ClothSim(garment, batch=1, config=SimConfig(**{**config.__dict__, "self_collision": False}))
-    plain.reset(dropped(garment))
-    plain_wall = time_frames(plain, frames)
+    plain_drop_wall = time_drop(plain, frames)
     updates = plain.n_constraints * config.substeps * config.iterations * frames
 
     # one full pick-and-place from the flat garment: lift 0.25 m, move 0.3 m, lower, hold, release,
@@ -153,18 +154,18 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     for angle in (0.0, 2.1, 4.2):
         c, s = np.cos(angle), np.sin(angle)
         turn = np.array([[c, -s], [s, c]])
-        best, result = best_pick_place(sim, (turn @ pick)[None], (turn @ place)[None])
-        walls.append(best)
+        fastest, result = best_pick_place(sim, (turn @ pick)[None], (turn @ place)[None])
+        walls.append(fastest)
         frames_taken.append(int(result["frames"][0]))
     pick_place_wall = float(np.mean(walls))
     row = {
         "scene": name, "arch": arch, "particles": garment.n_particles,
         "constraints": sim.n_constraints, "self_collision": config.self_collision,
         "substeps": config.substeps, "iterations": config.iterations,
-        "ms_per_frame": 1000 * wall / frames,
-        "wall_s_per_sim_s": wall / (frames * config.frame_dt),
+        "ms_per_frame": 1000 * drop_wall / frames,
+        "wall_s_per_sim_s": drop_wall / (frames * config.frame_dt),
         **constraint_rates(garment, config),
-        "frame_constraint_updates_per_s": updates / plain_wall,
+        "frame_constraint_updates_per_s": updates / plain_drop_wall,
         "pick_place_wall_s": pick_place_wall,
         "pick_place_wall_s_each": [round(w, 3) for w in walls],
         "pick_place_frames_each": frames_taken,
@@ -181,15 +182,16 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
                 "batch_varied": (batch.reset, lambda: pick_and_place(batch, *varied))}
         alone = min(envs, 4)
         for b in range(alone):
-            runs[f"one_varied_{b}"] = (sim.reset, lambda b=b: pick_and_place(sim, varied[0][b:b + 1], varied[1][b:b + 1]))
-        best = best_walls(runs)
-        one_varied = np.mean([best[f"one_varied_{b}"] for b in range(alone)])
-        row["actions_per_s_same_action"] = envs / best["batch_same"]
-        row["speedup_same_action"] = envs * best["one_same"] / best["batch_same"]
-        row["actions_per_s_varied_actions"] = envs / best["batch_varied"]
-        row["speedup_varied_actions"] = envs * one_varied / best["batch_varied"]
+            one_action = (varied[0][b:b + 1], varied[1][b:b + 1])
+            runs[f"one_varied_{b}"] = (sim.reset, lambda a=one_action: pick_and_place(sim, *a))
+        timed = best_walls(runs)
+        one_varied = np.mean([timed[f"one_varied_{b}"] for b in range(alone)])
+        row["actions_per_s_same_action"] = envs / timed["batch_same"]
+        row["speedup_same_action"] = envs * timed["one_same"] / timed["batch_same"]
+        row["actions_per_s_varied_actions"] = envs / timed["batch_varied"]
+        row["speedup_varied_actions"] = envs * one_varied / timed["batch_varied"]
         row["envs"] = envs
-        row["actions_per_s_one_env"] = 1.0 / best["one_same"]
+        row["actions_per_s_one_env"] = 1.0 / timed["one_same"]
     return row
 
 

@@ -221,7 +221,8 @@ class ClothSim:
         # grippers: position at the frame start and the target reached at the frame end
         self.gripper = ti.Vector.field(3, ti.f32, shape=(B, G))
         self.gripper_target = ti.Vector.field(3, ti.f32, shape=(B, G))
-        self.next_targets = np.zeros((B, G, 3), np.float32)  # set by move_gripper, read by the next frame kernel
+        # where move_gripper sends each gripper; the next frame's kernel copies it to gripper_target
+        self._next_targets = np.zeros((B, G, 3), np.float32)
         # per-cloth flags and reductions
         self.active = ti.field(ti.i32, shape=B)
         self.rebuild = ti.field(ti.i32, shape=B)        # parallel solver: lists rebuilt this substep
@@ -314,7 +315,7 @@ class ClothSim:
             self.overflow: np.zeros(B, np.int32),
         }
         self.frame_stats[envs] = (0.0, N, 0.0)  # not settled until a frame has been stepped
-        self.next_targets[envs] = 0.0
+        self._next_targets[envs] = 0.0
         for f, value in fresh.items():
             if envs.all():
                 f.from_numpy(np.ascontiguousarray(value))
@@ -369,7 +370,8 @@ class ClothSim:
                              f"{int(np.flatnonzero(busy)[0])}: release it before grasping again")
         w = self.w.to_numpy()
         offsets = self.grip_offset.to_numpy()
-        gripper_pos, targets = self.gripper.to_numpy(), self.next_targets
+        gripper_pos = self.gripper.to_numpy()
+        targets = self._next_targets  # edited in place: the grasping gripper stays where it closed
         taken = np.zeros(self.batch, dtype=np.int64)
         for b in np.flatnonzero(envs):
             near = np.hypot(x[b, :, 0] - points[b, 0], x[b, :, 1] - points[b, 1]) < self.config.grasp_radius
@@ -410,7 +412,7 @@ class ClothSim:
             raise ValueError(f"gripper targets must have shape ({self.batch}, 3), got {targets.shape}")
         if not np.isfinite(targets).all():
             raise ValueError("gripper targets contain NaN or inf")
-        self.next_targets[:, gripper] = targets  # no kernel launch here: the next frame's kernel copies them
+        self._next_targets[:, gripper] = targets  # no kernel launch here: the next frame's kernel copies them
 
     def gripper_positions(self) -> np.ndarray:
         """(B, G, 3) gripper positions at the end of the last frame (or where they grasped), m."""
@@ -507,9 +509,9 @@ class ClothSim:
             self.uploaded_active = mask
         for _ in range(frames):
             if self.solver == "serial":
-                self._frame_serial(self.frame_stats, self.next_targets)
+                self._frame_serial(self.frame_stats, self._next_targets)
             else:
-                self._begin_frame(self.next_targets)
+                self._begin_frame(self._next_targets)
                 self._frame_parallel()
                 self._end_frame(self.frame_stats)
             self._check()
@@ -701,8 +703,8 @@ class ClothSim:
                 if o == 13:
                     lowest = i
             for k in range(self.cell_start[b, h], self.cell_start[b, h + 1]):
-                # nested ifs: each test runs only when the cheaper one before it passed; the
-                # distance first, as most candidates fail it
+                # nested ifs: each test runs only when the one before it passed; the distance
+                # first, as most candidates fail it
                 if (xi - self.cell_positions[b, k]).norm_sqr() < r2:
                     j = self.cell_entries[b, k]
                     if j > lowest and j != i:
