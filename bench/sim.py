@@ -129,13 +129,9 @@ def time_drop(sim: ClothSim, frames: int) -> float:
 def best_pick_place(sim: ClothSim, picks, places) -> tuple[float, dict]:
     """One pick-and-place of every cloth from the rest pose, timed `REPEATS` times: (the shortest
     wall time in s, the result of the last run)."""
-    walls = []
-    for _ in range(REPEATS):
-        sim.reset()
-        start = time.perf_counter()
-        result = pick_and_place(sim, picks, places)
-        walls.append(time.perf_counter() - start)
-    return min(walls), result
+    result = {}
+    fastest = best_walls({"action": (sim.reset, lambda: result.update(pick_and_place(sim, picks, places)))})
+    return fastest["action"], result
 
 
 def bench_scene(name, garment, config, envs, arch, pick, place):

@@ -221,7 +221,7 @@ class ClothSim:
         # grippers: position at the frame start and the target reached at the frame end
         self.gripper = ti.Vector.field(3, ti.f32, shape=(B, G))
         self.gripper_target = ti.Vector.field(3, ti.f32, shape=(B, G))
-        # where move_gripper sends each gripper; the next frame's kernel copies it to gripper_target
+        # where move_gripper sends each gripper; each frame's kernel first copies it to gripper_target
         self._next_targets = np.zeros((B, G, 3), np.float32)
         # per-cloth flags and reductions
         self.active = ti.field(ti.i32, shape=B)
@@ -307,7 +307,6 @@ class ClothSim:
         fresh = {  # field: its value for a freshly set cloth, (B, ...) broadcastable
             self.x: x, self.v: v, self.x_prev: x, self.x_frame: x,
             self.gripper: np.zeros((B, self.config.max_grippers, 3), np.float32),
-            self.gripper_target: np.zeros((B, self.config.max_grippers, 3), np.float32),
             self.w: np.broadcast_to(self.inv_mass0, (B, N)),
             self.grip: np.full((B, N), NO_GRIPPER, np.int32),
             self.anchor: np.full((B, N), NO_GRIPPER, np.int32),
@@ -371,7 +370,6 @@ class ClothSim:
         w = self.w.to_numpy()
         offsets = self.grip_offset.to_numpy()
         gripper_pos = self.gripper.to_numpy()
-        targets = self._next_targets  # edited in place: the grasping gripper stays where it closed
         taken = np.zeros(self.batch, dtype=np.int64)
         for b in np.flatnonzero(envs):
             near = np.hypot(x[b, :, 0] - points[b, 0], x[b, :, 1] - points[b, 1]) < self.config.grasp_radius
@@ -384,13 +382,12 @@ class ClothSim:
             grip[b, held] = gripper
             w[b, held] = 0.0
             offsets[b, held] = x[b, held] - centre
-            gripper_pos[b, gripper] = targets[b, gripper] = centre
+            gripper_pos[b, gripper] = self._next_targets[b, gripper] = centre  # it stays where it closed
             taken[b] = held.sum()
         self.grip.from_numpy(grip)
         self.w.from_numpy(w)
         self.grip_offset.from_numpy(offsets)
         self.gripper.from_numpy(gripper_pos)
-        self.gripper_target.from_numpy(targets)
         self._compute_tethers((taken > 0).astype(np.int32))
         return taken
 
