@@ -8,7 +8,8 @@ Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default 
 self-collision on. Then `hang_*` rows: the largest edge strain of a towel held at a corner and a
 shirt held at a sleeve cuff for 2 s, at several particle spacings. Then `place_*` rows: how far the
 grasped point ends from where the gripper put it, over random pick-and-places, and in how many of
-them a neighbour list overflowed (contacts missed; should be 0).
+them a neighbour list overflowed (contacts missed; should be 0). Then `tasks_*` rows: how many edges
+of the shipped test tasks' settled piles are stretched by more than 10%.
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
   constraint stage (serial sweeps), next to a bare serial Gauss-Seidel distance loop in Taichi over
@@ -18,12 +19,17 @@ them a neighbour list overflowed (contacts missed; should be 0).
 - `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
   self-collision off, the same drop) divided by their wall time.
 - `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, hold, release,
-  settle) from the flat cloth, the mean over three directions of the best of five runs each.
+  settle) from the flat cloth, the mean over three directions of the best of five runs each;
+  `edges_stretched_over_10pct_after_each`, `max_edge_strain_after_each`: the settled pile each
+  direction leaves (a few edges stay stretched where layers press on each other).
 - With --envs B: `speedup_same_action` is the throughput of B cloths in one simulator over one
   cloth's when all do the same action (parallel scaling); `speedup_varied_actions` when picks and
   places differ by up to 5 cm (the slowest cloth sets the pace), over one cloth doing those same
   actions one after another (the first 4 of them, timed alone, stand for all B); best of five
-  runs throughout.
+  runs throughout. `speedup_parallel_control` is the same ratio for pure arithmetic (no memory
+  traffic, nothing shared) in the simulator's thread layout, launched as often as the action has
+  frames and each launch as long as one of its frames, timed in turn with the cloths: what the
+  machine gives perfectly parallel work at that time (its second core is not always a whole core).
 """
 import argparse
 import json
@@ -33,9 +39,10 @@ import time
 import numpy as np
 import taichi as ti
 
-from taichi_cloth.garments import make_garment, make_square
+from taichi_cloth.garments import CATEGORIES, make_garment, make_square
 from taichi_cloth.primitive import pick_and_place
-from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, init_taichi
+from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, edge_strains, init_taichi
+from taichi_cloth.tasks import default_task_file, load_tasks
 
 REPEATS = 5  # timed runs of each measurement; the best one counts (other load only ever adds time)
 
@@ -134,6 +141,35 @@ def best_pick_place(sim: ClothSim, picks, places) -> tuple[float, dict]:
     return fastest["action"], result
 
 
+@ti.kernel
+def arithmetic(batch: ti.i32, steps: ti.i32, out: ti.types.ndarray()):
+    """`steps` multiply-adds in each of `batch` slots, one thread per slot, laid out as the
+    simulator's frame kernel lays out its cloths (the parallel control)."""
+    for b, first in ti.ndrange(batch, 4096):
+        if first == 0:
+            x, y = 0.0, 1.0
+            for _ in range(steps):
+                x = x * 0.9999999 + 1.0
+                y = y * 0.9999998 + x * 1e-9
+            out[b] = x + y
+
+
+def parallel_control(envs: int, launches: int, launch_s: float) -> dict:
+    """best_walls entries for the parallel control: `launches` launches of about `launch_s` each,
+    one slot and `envs` slots."""
+    out = np.zeros(envs, np.float32)
+    steps = 100_000
+    arithmetic(1, steps, out)  # compile
+    start = time.perf_counter()
+    arithmetic(1, steps, out)
+    steps = max(1, int(steps * launch_s / (time.perf_counter() - start)))
+
+    def launch_all(batch):
+        for _ in range(launches):
+            arithmetic(batch, steps, out)
+    return {"control_one": (None, lambda: launch_all(1)), "control_batch": (None, lambda: launch_all(envs))}
+
+
 def bench_scene(name, garment, config, envs, arch, pick, place):
     sim = ClothSim(garment, batch=1, config=config)
     frames = 60
@@ -146,13 +182,16 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
     # settle; three pick points, each in its own direction (best of REPEATS: other load on the
     # machine only ever adds time)
     pick_and_place(sim, np.array([pick]), np.array([place]))  # compile and warm up
-    walls, frames_taken = [], []
+    walls, frames_taken, stretched, strain = [], [], [], []
     for angle in (0.0, 2.1, 4.2):
         c, s = np.cos(angle), np.sin(angle)
         turn = np.array([[c, -s], [s, c]])
         fastest, result = best_pick_place(sim, (turn @ pick)[None], (turn @ place)[None])
         walls.append(fastest)
         frames_taken.append(int(result["frames"][0]))
+        edge_strain = sim.edge_strains()[0]
+        stretched.append(int((edge_strain > 0.1).sum()))
+        strain.append(round(float(edge_strain.max()), 3))
     pick_place_wall = float(np.mean(walls))
     row = {
         "scene": name, "arch": arch, "particles": garment.n_particles,
@@ -165,6 +204,9 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         "pick_place_wall_s": pick_place_wall,
         "pick_place_wall_s_each": [round(w, 3) for w in walls],
         "pick_place_frames_each": frames_taken,
+        "edges": len(garment.edges()),
+        "edges_stretched_over_10pct_after_each": stretched,
+        "max_edge_strain_after_each": strain,
     }
     if envs > 1:
         batch = ClothSim(garment, batch=envs, config=config)
@@ -180,12 +222,14 @@ def bench_scene(name, garment, config, envs, arch, pick, place):
         for b in range(alone):
             one_action = (varied[0][b:b + 1], varied[1][b:b + 1])
             runs[f"one_varied_{b}"] = (sim.reset, lambda a=one_action: pick_and_place(sim, *a))
+        runs.update(parallel_control(envs, frames_taken[0], walls[0] / frames_taken[0]))
         timed = best_walls(runs)
         one_varied = np.mean([timed[f"one_varied_{b}"] for b in range(alone)])
         row["actions_per_s_same_action"] = envs / timed["batch_same"]
         row["speedup_same_action"] = envs * timed["one_same"] / timed["batch_same"]
         row["actions_per_s_varied_actions"] = envs / timed["batch_varied"]
         row["speedup_varied_actions"] = envs * one_varied / timed["batch_varied"]
+        row["speedup_parallel_control"] = envs * timed["control_one"] / timed["control_batch"]
         row["envs"] = envs
         row["actions_per_s_one_env"] = 1.0 / timed["one_same"]
     return row
@@ -245,6 +289,25 @@ def placement_rows(cases: int = 16) -> list[dict]:
     return rows
 
 
+def task_strain_rows() -> list[dict]:
+    """How stretched the settled piles of the shipped test task files lie (no simulation)."""
+    rows = []
+    for category in CATEGORIES:
+        path = default_task_file(category)
+        if not path.exists():
+            continue
+        tasks = load_tasks(path, category)
+        strain = edge_strains(tasks.garment, tasks.positions)  # (tasks, edges)
+        stretched = (strain > 0.1).sum(axis=1)
+        rows.append({"scene": f"tasks_{category}", "tasks": len(tasks), "edges": strain.shape[1],
+                     "edges_stretched_over_10pct_median": int(np.median(stretched)),
+                     "edges_stretched_over_10pct_range": [int(stretched.min()), int(stretched.max())],
+                     "edge_strain_p99_median": round(float(np.median(np.percentile(strain, 99, axis=1))), 3),
+                     "max_edge_strain_range": [round(float(strain.max(axis=1).min()), 3),
+                                               round(float(strain.max(axis=1).max()), 3)]})
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", action="store_true", help="print one JSON object per line")
@@ -265,6 +328,7 @@ def main():
                             np.array([-0.1, 0.05])))
     rows += hanging_rows()
     rows += placement_rows()
+    rows += task_strain_rows()
     for row in rows:
         row["cpu_cores"] = os.cpu_count()
         print(json.dumps(row) if args.json else row, flush=True)

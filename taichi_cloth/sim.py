@@ -156,6 +156,14 @@ def triangle_corners(rest: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     return ids, np.stack([l_ab, c_x, c_y, l_ac, l_bc], axis=1).astype(np.float32)
 
 
+def edge_strains(garment: "Garment", x: np.ndarray) -> np.ndarray:
+    """(..., E) relative stretch |x_i - x_j| / L - 1 of each mesh edge, in `garment.edges()` order,
+    for positions x (..., N, 3)."""
+    e, rest = garment.edges(), garment.rest_positions
+    rest_length = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    return np.linalg.norm(x[..., e[:, 0], :] - x[..., e[:, 1], :], axis=-1) / rest_length - 1.0
+
+
 def particle_masses(garment: "Garment", density: float) -> np.ndarray:
     """Each particle carries a third of the area of its triangles (lumped mass, kg)."""
     p = garment.rest_positions.astype(np.float64)
@@ -996,10 +1004,10 @@ class ClothSim:
                 self.update_velocity(b, i, self.config.dt)
 
     # ------------------------------------------------------------ measures
+    def edge_strains(self) -> np.ndarray:
+        """(B, E) relative stretch of each mesh edge (see `edge_strains`)."""
+        return edge_strains(self.garment, self.positions())
+
     def edge_strain(self) -> np.ndarray:
-        """(B,) largest relative stretch |x_i - x_j| / L - 1 over the mesh edges."""
-        x = self.positions()
-        e = self.garment.edges()
-        rest = np.linalg.norm(self.garment.rest_positions[e[:, 0]] - self.garment.rest_positions[e[:, 1]], axis=1)
-        length = np.linalg.norm(x[:, e[:, 0]] - x[:, e[:, 1]], axis=2)
-        return (length / rest - 1.0).max(axis=1)
+        """(B,) largest relative stretch over the mesh edges."""
+        return self.edge_strains().max(axis=1)

@@ -72,6 +72,26 @@ def test_hanging_strain(spacing):
     assert sim.positions()[0, :, 2].min() > 0.0, "a 0.5 m towel hung 0.8 m up must not touch the table"
 
 
+def test_edge_strains_measure_stretch(towel, towel_sim):
+    """Per-edge strain: zero at rest, exactly the scale factor's stretch on a scaled cloth."""
+    sim = towel_sim
+    sim.reset()
+    strains = sim.edge_strains()
+    assert strains.shape == (1, len(towel.edges()))
+    np.testing.assert_allclose(strains, 0.0, atol=1e-6)
+    stretched = towel.rest_positions.copy()
+    stretched[:, :2] *= 1.1
+    stretched[:3, 0] += 0.01  # and a few particles pulled further out along x
+    sim.reset(stretched)
+    e, r = towel.edges(), towel.rest_positions
+    expected = (np.linalg.norm(stretched[e[:, 0]] - stretched[e[:, 1]], axis=1)
+                / np.linalg.norm(r[e[:, 0]] - r[e[:, 1]], axis=1) - 1.0)
+    np.testing.assert_allclose(sim.edge_strains()[0], expected, atol=1e-5)
+    assert np.isclose(np.median(sim.edge_strains()), 0.1, atol=1e-5)
+    assert sim.edge_strain()[0] == sim.edge_strains()[0].max() > 0.1
+    sim.reset()
+
+
 def held_and_tethers(garment, sim):
     """Cloth 0's held particles, each particle's straight rest distance to the nearest of them,
     and its tether length."""
