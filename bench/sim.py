@@ -8,8 +8,10 @@ Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default 
 self-collision on. Then `hang_*` rows: the largest edge strain of a towel held at a corner and a
 shirt held at a sleeve cuff for 2 s, at several particle spacings. Then `place_*` rows: how far the
 grasped point ends from where the gripper put it, over random pick-and-places, and in how many of
-them a neighbour list overflowed (contacts missed; should be 0). Then `tasks_*` rows: how many edges
-of the shipped test tasks' settled piles are stretched by more than 10%.
+them a neighbour list overflowed (contacts missed; should be 0). Then `tasks_*` rows, one per
+shipped test task file (no simulation; categories without one are skipped): over its settled piles,
+the median and range of the number of edges stretched by more than 10%, the median of each pile's
+99th percentile of edge strain, and the range of each pile's largest strain.
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
   constraint stage (serial sweeps), next to a bare serial Gauss-Seidel distance loop in Taichi over
@@ -21,15 +23,16 @@ of the shipped test tasks' settled piles are stretched by more than 10%.
 - `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, hold, release,
   settle) from the flat cloth, the mean over three directions of the best of five runs each;
   `edges_stretched_over_10pct_after_each`, `max_edge_strain_after_each`: the settled pile each
-  direction leaves (a few edges stay stretched where layers press on each other).
+  direction leaves (edges stay stretched where layers press on each other, or where a layer is
+  caught between the two ends of an edge).
 - With --envs B: `speedup_same_action` is the throughput of B cloths in one simulator over one
   cloth's when all do the same action (parallel scaling); `speedup_varied_actions` when picks and
   places differ by up to 5 cm (the slowest cloth sets the pace), over one cloth doing those same
   actions one after another (the first 4 of them, timed alone, stand for all B); best of five
-  runs throughout. `speedup_parallel_control` is the same ratio for pure arithmetic (no memory
-  traffic, nothing shared) in the simulator's thread layout, launched as often as the action has
-  frames and each launch as long as one of its frames, timed in turn with the cloths: what the
-  machine gives perfectly parallel work at that time (its second core is not always a whole core).
+  runs throughout. `speedup_parallel_control` is the same ratio for compute-only arithmetic (no
+  memory traffic, nothing shared), one thread per slot as in the frame kernel, launched as often as
+  the action has frames and each launch about as long as one of its frames, timed in turn with the
+  cloths: what the machine's second core gives such work at that time (not always a whole core).
 """
 import argparse
 import json
@@ -143,8 +146,8 @@ def best_pick_place(sim: ClothSim, picks, places) -> tuple[float, dict]:
 
 @ti.kernel
 def arithmetic(batch: ti.i32, steps: ti.i32, out: ti.types.ndarray()):
-    """`steps` multiply-adds in each of `batch` slots, one thread per slot, laid out as the
-    simulator's frame kernel lays out its cloths (the parallel control)."""
+    """`steps` multiply-adds in each of `batch` slots, one thread per slot through a (slot, index)
+    loop like the simulator's frame kernel: the compute-only control (no memory traffic)."""
     for b, first in ti.ndrange(batch, 4096):
         if first == 0:
             x, y = 0.0, 1.0
@@ -155,8 +158,8 @@ def arithmetic(batch: ti.i32, steps: ti.i32, out: ti.types.ndarray()):
 
 
 def parallel_control(envs: int, launches: int, launch_s: float) -> dict:
-    """best_walls entries for the parallel control: `launches` launches of about `launch_s` each,
-    one slot and `envs` slots."""
+    """best_walls entries for the compute-only control: `launches` launches of about `launch_s`
+    each (calibrated on one launch), one slot and `envs` slots."""
     out = np.zeros(envs, np.float32)
     steps = 100_000
     arithmetic(1, steps, out)  # compile
@@ -300,7 +303,7 @@ def task_strain_rows() -> list[dict]:
         strain = edge_strains(tasks.garment, tasks.positions)  # (tasks, edges)
         stretched = (strain > 0.1).sum(axis=1)
         rows.append({"scene": f"tasks_{category}", "tasks": len(tasks), "edges": strain.shape[1],
-                     "edges_stretched_over_10pct_median": int(np.median(stretched)),
+                     "edges_stretched_over_10pct_median": float(np.median(stretched)),
                      "edges_stretched_over_10pct_range": [int(stretched.min()), int(stretched.max())],
                      "edge_strain_p99_median": round(float(np.median(np.percentile(strain, 99, axis=1))), 3),
                      "max_edge_strain_range": [round(float(strain.max(axis=1).min()), 3),

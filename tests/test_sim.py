@@ -5,7 +5,7 @@ import pytest
 from taichi_cloth.garments import CATEGORIES, DEFAULT_SPACING, make_garment
 from taichi_cloth.primitive import PickPlaceConfig, gripper_path, pick_and_place
 from taichi_cloth.render import Renderer, flat_area
-from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig, two_ring
+from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig, edge_strains, two_ring
 
 COARSE = 0.03   # m particle spacing for tests
 CFG = SimConfig()
@@ -73,23 +73,30 @@ def test_hanging_strain(spacing):
 
 
 def test_edge_strains_measure_stretch(towel, towel_sim):
-    """Per-edge strain: zero at rest, exactly the scale factor's stretch on a scaled cloth."""
+    """Per-edge strain in `garment.edges()` order: zero at rest, exactly +10% on a cloth scaled by
+    1.1, -10% scaled by 0.9, more on the edges of a particle pulled out of the scaled cloth; the
+    module function takes stacked positions."""
     sim = towel_sim
-    sim.reset()
-    strains = sim.edge_strains()
-    assert strains.shape == (1, len(towel.edges()))
-    np.testing.assert_allclose(strains, 0.0, atol=1e-6)
-    stretched = towel.rest_positions.copy()
-    stretched[:, :2] *= 1.1
-    stretched[:3, 0] += 0.01  # and a few particles pulled further out along x
-    sim.reset(stretched)
-    e, r = towel.edges(), towel.rest_positions
-    expected = (np.linalg.norm(stretched[e[:, 0]] - stretched[e[:, 1]], axis=1)
-                / np.linalg.norm(r[e[:, 0]] - r[e[:, 1]], axis=1) - 1.0)
-    np.testing.assert_allclose(sim.edge_strains()[0], expected, atol=1e-5)
-    assert np.isclose(np.median(sim.edge_strains()), 0.1, atol=1e-5)
-    assert sim.edge_strain()[0] == sim.edge_strains()[0].max() > 0.1
-    sim.reset()
+    e = towel.edges()
+    try:
+        sim.reset()
+        assert sim.edge_strains().shape == (1, len(e))
+        np.testing.assert_allclose(sim.edge_strains(), 0.0, atol=1e-6)
+        scaled = {f: towel.rest_positions * np.array([f, f, 1.0], np.float32) for f in (1.1, 0.9)}
+        pulled = scaled[1.1].copy()
+        pulled[0, 0] -= 0.01  # particle 0 (a corner) 1 cm further out along -x
+        sim.reset(pulled)
+        strain = sim.edge_strains()[0]
+        touches = (e == 0).any(axis=1)
+        np.testing.assert_allclose(strain[~touches], 0.1, atol=1e-5)
+        assert (strain[touches] > 0.1 + 1e-3).all()
+        assert sim.edge_strain()[0] == strain.max()
+        stacked = edge_strains(towel, np.stack([scaled[1.1], scaled[0.9]]))
+        assert stacked.shape == (2, len(e))
+        np.testing.assert_allclose(stacked[0], 0.1, atol=1e-5)
+        np.testing.assert_allclose(stacked[1], -0.1, atol=1e-5)
+    finally:
+        sim.reset()
 
 
 def held_and_tethers(garment, sim):
