@@ -14,6 +14,7 @@ import dataclasses
 import inspect
 import os
 import re
+import sys
 import time
 
 import cv2
@@ -26,6 +27,9 @@ from .sim import ClothSim, SimConfig, init_taichi
 
 
 NOT_FLAGS = ("gripper",)  # PickPlaceConfig fields the demo fixes: it uses gripper 0
+NO_WINDOW = ("--gui could not open a GGUI window ({}); it needs a display and a Vulkan driver (headless: "
+             "`xvfb-run -a python -m taichi_cloth.demo --gui` with Mesa's lavapipe). Without --gui the demo "
+             "writes a PNG strip and an MP4 instead.")
 
 
 def field_comments(cls) -> dict[str, str]:
@@ -75,6 +79,10 @@ def main(argv=None) -> None:
         pick_place = config_from_args(args, PickPlaceConfig, skip=NOT_FLAGS)
     except ValueError as error:  # a flag out of range: say which, without a traceback
         parser.error(str(error))
+    if args.gui and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                             or os.environ.get("WAYLAND_DISPLAY")):
+        # without a display Taichi's window library ends the process before Python sees an error
+        raise SystemExit(NO_WINDOW.format("no display: DISPLAY and WAYLAND_DISPLAY are unset"))
     init_taichi(args.arch, offline_cache=True)
     garment = make_garment(args.category, seed=args.seed, spacing=args.spacing)
     sim = ClothSim(garment, batch=1, config=config)
@@ -85,9 +93,8 @@ def main(argv=None) -> None:
     if args.gui:
         try:
             window = LiveView(garment)
-        except Exception as error:  # Taichi raises RuntimeError without a display or Vulkan
-            raise SystemExit(f"--gui could not open a GGUI window ({error}); it needs a display. "
-                             "Without --gui the demo writes a PNG strip and an MP4 instead.")
+        except Exception as error:  # Taichi raises RuntimeError without Vulkan
+            raise SystemExit(NO_WINDOW.format(error))
     frames, strip = [], []
 
     def show(label: str) -> None:
@@ -98,7 +105,7 @@ def main(argv=None) -> None:
                     0.45, (255, 255, 255), 1, cv2.LINE_AA)
         frames.append(image)
         if window is not None:
-            window.draw(sim.positions()[0])
+            window.draw(sim.positions()[0], sim.gripper_positions()[0, :1] if label == "carry" else None)
 
     start = time.perf_counter()
     # 1. drop, twisted, from 0.3 m and settle
@@ -145,27 +152,40 @@ def main(argv=None) -> None:
 
 
 class LiveView:
-    """A GGUI window showing the cloth mesh in 3-D (needs a display)."""
+    """A GGUI window showing the cloth mesh in 3-D over the table, and the gripper while it
+    holds the cloth (needs a display, or Xvfb with a software Vulkan driver)."""
 
-    def __init__(self, garment):
+    def __init__(self, garment, workspace: float = 1.44):
         import taichi as ti
-        self.ti = ti
         self.window = ti.ui.Window("taichi-cloth", (800, 800), vsync=True)
         self.canvas, self.scene = self.window.get_canvas(), self.window.get_scene()
+        self.canvas.set_background_color((0.12, 0.12, 0.14))
         self.camera = ti.ui.Camera()
-        self.camera.position(0.0, -1.4, 1.0)
+        self.camera.position(0.0, -1.1, 0.8)
         self.camera.lookat(0.0, 0.0, 0.05)
         self.camera.up(0.0, 0.0, 1.0)
         self.vertices = ti.Vector.field(3, ti.f32, shape=garment.n_particles)
         self.indices = ti.field(ti.i32, shape=garment.faces.size)
         self.indices.from_numpy(garment.faces.reshape(-1).astype(np.int32))
+        half = workspace / 2  # the table under the camera's workspace, just below z = 0
+        self.table = ti.Vector.field(3, ti.f32, shape=4)
+        self.table.from_numpy(np.array([[-half, -half, -1e-3], [half, -half, -1e-3], [half, half, -1e-3],
+                                        [-half, half, -1e-3]], dtype=np.float32))
+        self.table_indices = ti.field(ti.i32, shape=6)
+        self.table_indices.from_numpy(np.array([0, 1, 2, 0, 2, 3], dtype=np.int32))
+        self.gripper = ti.Vector.field(3, ti.f32, shape=1)
 
-    def draw(self, positions: np.ndarray) -> None:
+    def draw(self, positions: np.ndarray, gripper: np.ndarray | None = None) -> None:
+        """positions (N, 3); gripper (1, 3) while it holds the cloth, else None."""
         self.vertices.from_numpy(positions.astype(np.float32))
         self.scene.set_camera(self.camera)
         self.scene.ambient_light((0.4, 0.4, 0.4))
         self.scene.point_light(pos=(0.5, -0.5, 2.0), color=(1, 1, 1))
+        self.scene.mesh(self.table, indices=self.table_indices, color=(0.45, 0.45, 0.45), two_sided=True)
         self.scene.mesh(self.vertices, indices=self.indices, color=(0.85, 0.35, 0.25), two_sided=True)
+        if gripper is not None:
+            self.gripper.from_numpy(gripper.astype(np.float32))
+            self.scene.particles(self.gripper, radius=0.015, color=(0.3, 0.8, 1.0))
         self.canvas.scene(self.scene)
         self.window.show()
 

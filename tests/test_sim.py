@@ -1,4 +1,6 @@
 """Physics invariants of the XPBD cloth simulator, on coarse garments so that the suite stays fast."""
+import sys
+
 import numpy as np
 import pytest
 
@@ -434,3 +436,15 @@ def test_demo_refuses_out_of_range_flags(capsys):
         with pytest.raises(SystemExit) as exit_info:
             demo.main(flags)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is for Linux")
+def test_demo_gui_without_a_display_says_so(monkeypatch, tmp_path):
+    # Taichi's window library would end the process without a Python error: the demo checks first
+    from taichi_cloth import demo
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        demo.main(["--gui", "--category", "towel", "--out", str(tmp_path)])
+    assert "no display" in str(exit_info.value.code) and "xvfb-run" in str(exit_info.value.code)
+    assert not list(tmp_path.iterdir())  # it stopped before simulating anything
