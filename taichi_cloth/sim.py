@@ -101,6 +101,10 @@ def init_taichi(arch: str = "cpu", seed: int = 0, **kwargs) -> None:
     if arch not in archs:
         raise ValueError(f"arch must be one of {sorted(archs)}, got {arch!r}")
     ti.init(arch=archs[arch], random_seed=seed, log_level=ti.WARN, **kwargs)
+    if arch == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:  # Taichi fell back to the CPU
+        raise RuntimeError("arch 'cuda' was asked for, but Taichi found no usable CUDA device and fell "
+                           "back to the CPU; check the driver (nvidia-smi), or use arch 'auto' (a GPU "
+                           "if there is one, else the CPU) or 'cpu'")
 
 
 def color_constraints(pairs: np.ndarray, n_particles: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,5 @@
 """Physics invariants of the XPBD cloth simulator, on coarse garments so that the suite stays fast."""
+import subprocess
 import sys
 
 import numpy as np
@@ -436,6 +437,16 @@ def test_demo_refuses_out_of_range_flags(capsys):
         with pytest.raises(SystemExit) as exit_info:
             demo.main(flags)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_cuda_asked_for_without_cuda_is_an_error():
+    # Taichi falls back to the CPU when CUDA is missing; arch "cuda" must not do that silently
+    code = ("import taichi as ti; from taichi_cloth.sim import init_taichi; init_taichi('cuda'); "
+            "print('arch', ti.lang.impl.current_cfg().arch.name)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    if run.returncode == 0 and "arch cuda" in run.stdout:
+        pytest.skip("this machine has CUDA")
+    assert run.returncode != 0 and "no usable CUDA device" in run.stderr
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is for Linux")

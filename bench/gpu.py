@@ -1,0 +1,111 @@
+"""The GPU figures of issue 2 in one short run: the CUDA backend's physics next to the CPU's
+parallel solver on the same scene, then batched pick-and-place throughput of the default shirt.
+
+    python bench/gpu.py --json                                   # on a machine with CUDA
+    python bench/gpu.py --json --arch cpu --batches 1,2          # the same code on the CPU (a dry run)
+    python bench/gpu.py --json --arch gpu --category towel --spacing 0.05 --batches ""   # any GPU backend
+
+Rows:
+- `physics`: two garments (default: the default shirt) in the parallel solver, dropped from 0.3 m for 60 frames, then one
+  pick-and-place each; the largest distance between this arch's particles and those of the same
+  run on the CPU's parallel solver (a subprocess), after the drop and after the action, and the
+  frames each took. Float rounding differs between backends, so the two may agree after the drop
+  and drift apart during the action (a contact resolved a little differently can flip a fold):
+  both must stay finite and above the table.
+- `throughput`: B shirts in one simulator (the arch's default solver), each a pick-and-place of
+  its own (picks and places up to 5 cm apart), best of two after a warm-up that compiles:
+  `actions_per_s` = B / wall time of the batch (issue 2's target on a GPU: B >= 256 and >= 100).
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import taichi as ti
+
+from sim import dropped  # bench/sim.py
+from taichi_cloth.garments import DEFAULT_SPACING, make_garment
+from taichi_cloth.primitive import pick_and_place
+from taichi_cloth.sim import ClothSim, init_taichi
+
+PICK, PLACE = np.array([0.2, 0.05]), np.array([-0.1, 0.05])  # bench/sim.py's shirt action
+
+
+def physics_run(garment) -> dict:
+    """Drop two garments, then one pick-and-place each; positions after each stage."""
+    sim = ClothSim(garment, batch=2, solver="parallel")
+    sim.reset(dropped(garment))
+    sim.step(60)
+    dropped_x = sim.positions()
+    # each cloth's particle nearest to bench/sim.py's pick point (a coarse cloth may have none within
+    # the grasp radius of the point itself)
+    picks = np.stack([x[np.argmin(np.linalg.norm(x[:, :2] - PICK, axis=1)), :2] for x in dropped_x])
+    result = pick_and_place(sim, picks.astype(np.float64), np.stack([PLACE, PLACE + [0.0, 0.05]]))
+    return {"dropped": dropped_x, "placed": sim.positions(), "frames": result["frames"].astype(np.int64)}
+
+
+def physics_row(arch: str, args) -> dict:
+    garment = make_garment(args.category, spacing=args.spacing)
+    here = physics_run(garment)
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "cpu.npz")
+        subprocess.run([sys.executable, __file__, "--arch", "cpu", "--category", args.category,
+                        "--spacing", str(garment.spacing), "--reference", path], check=True)
+        with np.load(path, allow_pickle=False) as cpu:
+            cpu = dict(cpu)
+    return {"scene": "physics", "arch": arch, "category": args.category, "spacing": garment.spacing,
+            "particles": garment.n_particles,
+            "finite": bool(np.isfinite(here["placed"]).all()),
+            "lowest_z": round(float(here["placed"][..., 2].min()), 5),
+            "max_deviation_m_after_drop": float(np.abs(here["dropped"] - cpu["dropped"]).max()),
+            "max_deviation_m_after_action": float(np.abs(here["placed"] - cpu["placed"]).max()),
+            "median_deviation_m_after_action": float(np.median(np.linalg.norm(here["placed"] - cpu["placed"], axis=2))),
+            "frames": here["frames"].tolist(), "frames_cpu": cpu["frames"].tolist()}
+
+
+def throughput_row(arch: str, batch: int) -> dict:
+    garment = make_garment("shirt")
+    sim = ClothSim(garment, batch=batch)
+    rng = np.random.default_rng(0)
+    picks = PICK + rng.uniform(-0.05, 0.05, (batch, 2))
+    places = PLACE + rng.uniform(-0.05, 0.05, (batch, 2))
+    pick_and_place(sim, picks, places)  # compile
+    walls, frames = [], None
+    for _ in range(2):
+        sim.reset()
+        start = time.perf_counter()
+        frames = pick_and_place(sim, picks, places)["frames"]
+        walls.append(time.perf_counter() - start)
+    wall = min(walls)
+    return {"scene": "throughput", "arch": arch, "solver": sim.solver, "envs": batch,
+            "particles": garment.n_particles, "pick_place_wall_s": round(wall, 3),
+            "actions_per_s": round(batch / wall, 2), "frames_max": int(frames.max())}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--arch", default="cuda", choices=["cpu", "cuda", "gpu"],
+                        help="cuda; gpu is Taichi's choice of GPU backend (Vulkan too)")
+    parser.add_argument("--batches", default="1,16,64,256", help="shirts per simulator, comma separated")
+    parser.add_argument("--category", default="shirt", help="garment of the physics row")
+    parser.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="its particle spacing, m")
+    parser.add_argument("--json", action="store_true", help="print one JSON object per line")
+    parser.add_argument("--reference", default=None, help=argparse.SUPPRESS)  # internal: the CPU run
+    args = parser.parse_args()
+    init_taichi(args.arch, offline_cache=True)
+    arch = ti.lang.impl.current_cfg().arch.name
+    if args.reference:
+        np.savez(args.reference, **physics_run(make_garment(args.category, spacing=args.spacing)))
+        return
+    rows = [physics_row(arch, args)]
+    rows += [throughput_row(arch, int(b)) for b in args.batches.split(",") if b]
+    for row in rows:
+        print(json.dumps(row) if args.json else row, flush=True)
+
+
+if __name__ == "__main__":
+    main()
