@@ -6,15 +6,17 @@ parallel solver on the same scene, then batched pick-and-place throughput of the
     python bench/gpu.py --json --arch gpu --category towel --spacing 0.05 --batches ""   # any GPU backend
 
 Rows:
-- `physics`: two garments (default: the default shirt) in the parallel solver, dropped from 0.3 m for 60 frames, then one
-  pick-and-place each; the largest distance between this arch's particles and those of the same
-  run on the CPU's parallel solver (a subprocess), after the drop and after the action, and the
-  frames each took. Float rounding differs between backends, so the two may agree after the drop
-  and drift apart during the action (a contact resolved a little differently can flip a fold):
-  both must stay finite and above the table.
+- `physics`: two garments (`--category`, default the shirt) in the parallel solver, dropped from
+  0.3 m for 60 frames, then one pick-and-place each; the largest and the median distance between
+  this arch's particles and those of the same run on the CPU's parallel solver (a subprocess),
+  after the drop and after the action, and the frames each took. Backends round floats
+  differently, so the two may agree after the drop and drift apart during the action (a contact
+  resolved a little differently can flip a fold). The row also reports whether the positions are
+  finite and the lowest height (the table is z = 0).
 - `throughput`: B shirts in one simulator (the arch's default solver), each a pick-and-place of
   its own (picks and places up to 5 cm apart), best of two after a warm-up that compiles:
-  `actions_per_s` = B / wall time of the batch (issue 2's target on a GPU: B >= 256 and >= 100).
+  `actions_per_s` = B / wall time of the batch (issue 2's target on a GPU: 100 actions/s or more
+  with B = 256).
 """
 import argparse
 import json
@@ -27,8 +29,7 @@ import time
 import numpy as np
 import taichi as ti
 
-from sim import dropped  # bench/sim.py
-from taichi_cloth.garments import DEFAULT_SPACING, make_garment
+from taichi_cloth.garments import CATEGORIES, DEFAULT_SPACING, make_garment
 from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.sim import ClothSim, init_taichi
 
@@ -38,7 +39,7 @@ PICK, PLACE = np.array([0.2, 0.05]), np.array([-0.1, 0.05])  # bench/sim.py's sh
 def physics_run(garment) -> dict:
     """Drop two garments, then one pick-and-place each; positions after each stage."""
     sim = ClothSim(garment, batch=2, solver="parallel")
-    sim.reset(dropped(garment))
+    sim.reset(garment.rest_positions + np.array([0.0, 0.0, 0.3], dtype=np.float32))
     sim.step(60)
     dropped_x = sim.positions()
     # each cloth's particle nearest to bench/sim.py's pick point (a coarse cloth may have none within
@@ -54,16 +55,19 @@ def physics_row(arch: str, args) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         path = os.path.join(folder, "cpu.npz")
         subprocess.run([sys.executable, __file__, "--arch", "cpu", "--category", args.category,
-                        "--spacing", str(garment.spacing), "--reference", path], check=True)
-        with np.load(path, allow_pickle=False) as cpu:
-            cpu = dict(cpu)
+                        "--spacing", str(garment.spacing), "--reference", path],
+                       check=True, stdout=subprocess.DEVNULL)  # keep Taichi's banner out of the JSON
+        with np.load(path, allow_pickle=False) as saved:
+            cpu = dict(saved)
+    dropped_apart = np.linalg.norm(here["dropped"] - cpu["dropped"], axis=-1)
+    placed_apart = np.linalg.norm(here["placed"] - cpu["placed"], axis=-1)
     return {"scene": "physics", "arch": arch, "category": args.category, "spacing": garment.spacing,
             "particles": garment.n_particles,
             "finite": bool(np.isfinite(here["placed"]).all()),
             "lowest_z": round(float(here["placed"][..., 2].min()), 5),
-            "max_deviation_m_after_drop": float(np.abs(here["dropped"] - cpu["dropped"]).max()),
-            "max_deviation_m_after_action": float(np.abs(here["placed"] - cpu["placed"]).max()),
-            "median_deviation_m_after_action": float(np.median(np.linalg.norm(here["placed"] - cpu["placed"], axis=2))),
+            "max_deviation_m_after_drop": float(dropped_apart.max()),
+            "max_deviation_m_after_action": float(placed_apart.max()),
+            "median_deviation_m_after_action": float(np.median(placed_apart)),
             "frames": here["frames"].tolist(), "frames_cpu": cpu["frames"].tolist()}
 
 
@@ -89,9 +93,10 @@ def throughput_row(arch: str, batch: int) -> dict:
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--arch", default="cuda", choices=["cpu", "cuda", "gpu"],
-                        help="cuda; gpu is Taichi's choice of GPU backend (Vulkan too)")
+                        help="cuda (an error without CUDA); gpu: Taichi's choice of CUDA, Vulkan or Metal, "
+                             "else the CPU; cpu: a dry run")
     parser.add_argument("--batches", default="1,16,64,256", help="shirts per simulator, comma separated")
-    parser.add_argument("--category", default="shirt", help="garment of the physics row")
+    parser.add_argument("--category", default="shirt", choices=CATEGORIES, help="garment of the physics row")
     parser.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="its particle spacing, m")
     parser.add_argument("--json", action="store_true", help="print one JSON object per line")
     parser.add_argument("--reference", default=None, help=argparse.SUPPRESS)  # internal: the CPU run

@@ -22,7 +22,7 @@ import numpy as np
 
 from .garments import CATEGORIES, make_garment
 from .primitive import PickPlaceConfig, gripper_path
-from .render import Renderer, flat_area
+from .render import WORKSPACE, Renderer, flat_area
 from .sim import ClothSim, SimConfig, init_taichi
 
 
@@ -155,7 +155,7 @@ class LiveView:
     """A GGUI window showing the cloth mesh in 3-D over the table, and the gripper while it
     holds the cloth (needs a display, or Xvfb with a software Vulkan driver)."""
 
-    def __init__(self, garment, workspace: float = 1.44):
+    def __init__(self, garment):
         import taichi as ti
         self.window = ti.ui.Window("taichi-cloth", (800, 800), vsync=True)
         self.canvas, self.scene = self.window.get_canvas(), self.window.get_scene()
@@ -167,7 +167,7 @@ class LiveView:
         self.vertices = ti.Vector.field(3, ti.f32, shape=garment.n_particles)
         self.indices = ti.field(ti.i32, shape=garment.faces.size)
         self.indices.from_numpy(garment.faces.reshape(-1).astype(np.int32))
-        half = workspace / 2  # the table under the camera's workspace, just below z = 0
+        half = WORKSPACE / 2  # the table under the camera's workspace, just below z = 0
         self.table = ti.Vector.field(3, ti.f32, shape=4)
         self.table.from_numpy(np.array([[-half, -half, -1e-3], [half, -half, -1e-3], [half, half, -1e-3],
                                         [-half, half, -1e-3]], dtype=np.float32))

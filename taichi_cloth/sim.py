@@ -96,7 +96,8 @@ class ClothSimError(RuntimeError):
 
 def init_taichi(arch: str = "cpu", seed: int = 0, **kwargs) -> None:
     """`ti.init` for entry points: arch is 'cpu', 'cuda', 'gpu' or 'auto' (Taichi's choice of GPU
-    backend, CUDA, Vulkan or Metal, when one is present, else the CPU)."""
+    backend, CUDA, Vulkan or Metal, when one is present, else the CPU). 'cuda' without a usable CUDA
+    device raises RuntimeError instead of Taichi's silent fall-back to the CPU."""
     archs = {"cpu": ti.cpu, "cuda": ti.cuda, "gpu": ti.gpu, "auto": ti.gpu}
     if arch not in archs:
         raise ValueError(f"arch must be one of {sorted(archs)}, got {arch!r}")

@@ -1,4 +1,5 @@
 """Physics invariants of the XPBD cloth simulator, on coarse garments so that the suite stays fast."""
+import os
 import subprocess
 import sys
 
@@ -450,12 +451,11 @@ def test_cuda_asked_for_without_cuda_is_an_error():
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is for Linux")
-def test_demo_gui_without_a_display_says_so(monkeypatch, tmp_path):
+def test_demo_gui_without_a_display_says_so(tmp_path):
     # Taichi's window library would end the process without a Python error: the demo checks first
-    from taichi_cloth import demo
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    with pytest.raises(SystemExit) as exit_info:
-        demo.main(["--gui", "--category", "towel", "--out", str(tmp_path)])
-    assert "no display" in str(exit_info.value.code) and "xvfb-run" in str(exit_info.value.code)
+    # (in a subprocess, so that a regression fails this test instead of ending the test session)
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    run = subprocess.run([sys.executable, "-m", "taichi_cloth.demo", "--gui", "--category", "towel",
+                          "--out", str(tmp_path)], env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode != 0 and "no display" in run.stderr and "xvfb-run" in run.stderr
     assert not list(tmp_path.iterdir())  # it stopped before simulating anything
