@@ -14,6 +14,7 @@ import dataclasses
 import inspect
 import os
 import re
+import subprocess
 import sys
 import time
 
@@ -79,10 +80,10 @@ def main(argv=None) -> None:
         pick_place = config_from_args(args, PickPlaceConfig, skip=NOT_FLAGS)
     except ValueError as error:  # a flag out of range: say which, without a traceback
         parser.error(str(error))
-    if args.gui and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
-                                                             or os.environ.get("WAYLAND_DISPLAY")):
-        # without a display Taichi's window library ends the process before Python sees an error
-        raise SystemExit(NO_WINDOW.format("no display: DISPLAY and WAYLAND_DISPLAY are unset"))
+    if args.gui:
+        problem = window_problem()
+        if problem:
+            raise SystemExit(NO_WINDOW.format(problem))
     init_taichi(args.arch, offline_cache=True)
     garment = make_garment(args.category, seed=args.seed, spacing=args.spacing)
     sim = ClothSim(garment, batch=1, config=config)
@@ -149,6 +150,20 @@ def main(argv=None) -> None:
     print(f"{args.category}: {garment.n_particles} particles, {len(frames)} frames "
           f"({len(frames) * config.frame_dt:.1f} s simulated) in {wall:.1f} s wall; "
           f"final coverage {renderer.coverage(sim.x, area)[0]:.3f}\nwrote {png} and {mp4}")
+
+
+def window_problem() -> str | None:
+    """Why a GGUI window cannot open here, or None. Without a display Taichi's window library ends
+    the process before Python sees an error, so a throw-away process opens one first."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display: DISPLAY and WAYLAND_DISPLAY are unset"
+    probe = ("import taichi as ti; ti.init(arch=ti.cpu, log_level=ti.ERROR); "
+             "ti.ui.Window('probe', (16, 16))")
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    if run.returncode != 0:
+        said = [line for line in (run.stdout + run.stderr).splitlines() if line and not line.startswith("[Taichi]")]
+        return said[-1] if said else f"a test window failed (exit status {run.returncode})"
+    return None
 
 
 class LiveView:

@@ -451,11 +451,16 @@ def test_cuda_asked_for_without_cuda_is_an_error():
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is for Linux")
-def test_demo_gui_without_a_display_says_so(tmp_path):
+@pytest.mark.parametrize("display, said", [(None, "no display"), (":987", "could not open a GGUI window")])
+def test_demo_gui_without_a_display_says_so(tmp_path, display, said):
     # Taichi's window library would end the process without a Python error: the demo checks first
-    # (in a subprocess, so that a regression fails this test instead of ending the test session)
+    # (in a subprocess, so that a regression fails this test instead of ending the test session);
+    # DISPLAY unset, or naming a display where no server runs
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    if display:
+        env["DISPLAY"] = display
     run = subprocess.run([sys.executable, "-m", "taichi_cloth.demo", "--gui", "--category", "towel",
-                          "--out", str(tmp_path)], env=env, capture_output=True, text=True, timeout=300)
-    assert run.returncode != 0 and "no display" in run.stderr and "xvfb-run" in run.stderr
-    assert not list(tmp_path.iterdir())  # it stopped before simulating anything
+                          "--out", str(tmp_path)], env=env, capture_output=True, text=True, timeout=300,
+                         cwd=tmp_path)
+    assert run.returncode != 0 and said in run.stderr and "xvfb-run" in run.stderr
+    assert not list(tmp_path.glob("demo_*"))  # it stopped before simulating anything
