@@ -29,6 +29,7 @@ import time
 import numpy as np
 import taichi as ti
 
+from sim import dropped  # bench/sim.py's drop start
 from taichi_cloth.garments import CATEGORIES, DEFAULT_SPACING, make_garment
 from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.sim import ClothSim, init_taichi
@@ -39,7 +40,7 @@ PICK, PLACE = np.array([0.2, 0.05]), np.array([-0.1, 0.05])  # bench/sim.py's sh
 def physics_run(garment) -> dict:
     """Drop two garments, then one pick-and-place each; positions after each stage."""
     sim = ClothSim(garment, batch=2, solver="parallel")
-    sim.reset(garment.rest_positions + np.array([0.0, 0.0, 0.3], dtype=np.float32))
+    sim.reset(dropped(garment))
     sim.step(60)
     dropped_x = sim.positions()
     # each cloth's particle nearest to bench/sim.py's pick point (a coarse cloth may have none within
