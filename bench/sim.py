@@ -20,7 +20,7 @@ the median and range of the number of edges stretched by more than 10%, the medi
 - `ms_per_frame`, `wall_s_per_sim_s`: 60 frames of the drop, best of five from the same start.
 - `frame_constraint_updates_per_s`: the constraint projections of whole frames (every stage,
   self-collision off, the same drop) divided by their wall time.
-- `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower, hold, release,
+- `pick_place_wall_s`: one full pick-and-place (lift 0.25 m, move 0.3 m, lower on a slant, release,
   settle) from the flat cloth, the mean over three directions of the best of five runs each;
   `edges_stretched_over_10pct_after_each`, `max_edge_strain_after_each`: the settled pile each
   direction leaves (edges stay stretched where layers press on each other, or where a layer is
@@ -261,7 +261,7 @@ def hanging_rows() -> list[dict]:
     return rows
 
 
-def placement_rows(cases: int = 16) -> list[dict]:
+def placement_rows(cases: int = 48) -> list[dict]:
     """Where the grasped point ends: random pick-and-places (10-30 cm) of the flat garment, each
     from the rest pose; the distance, after settling, from where the gripper put it."""
     rows = []

@@ -6,7 +6,7 @@
     python -m taichi_cloth.demo --gui                                     # live in Taichi's GGUI
 
 Every physical parameter of `SimConfig` and every setting of the pick-and-place (`PickPlaceConfig`:
-heights, speeds, the pause before the release) is a flag (`--help` lists them), so a student can
+heights, speeds, the slanted descent, the pause before the release) is a flag (`--help` lists them), so a student can
 change one and see what it does. Outputs go to `outputs/demo_<category>.{png,mp4}`.
 """
 import argparse

@@ -250,13 +250,14 @@ class _PublicViews:
     _episodes: _Episodes
 
     def _setup(self, batch: int, render_mode, category, tasks, resolution, max_steps, reward,
-               sim_config, lift_height, place_height, lift_speed, move_speed, max_settle_frames,
-               hold_frames, render_resolution, arch) -> None:
+               sim_config, lift_height, place_height, lift_speed, move_speed, lay_distance,
+               max_settle_frames, hold_frames, render_resolution, arch) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         pick_place = PickPlaceConfig(lift_height=lift_height, place_height=place_height,
                                      lift_speed=lift_speed, move_speed=move_speed,
-                                     max_settle_frames=max_settle_frames, hold_frames=hold_frames)
+                                     lay_distance=lay_distance, max_settle_frames=max_settle_frames,
+                                     hold_frames=hold_frames)
         self._episodes = _Episodes(batch, category, tasks, resolution, max_steps, reward, sim_config,
                                    pick_place, arch, render_resolution)
         self.render_mode = render_mode
@@ -305,9 +306,9 @@ class ClothUnfoldEnv(_PublicViews, gym.Env):
         max_steps: steps before the episode is truncated.
         reward: "threshold" (default), "over" or "immediate" (see the module docstring).
         sim_config: simulator settings; default those the tasks were made with.
-        lift_height, place_height, lift_speed, move_speed, max_settle_frames, hold_frames: the
-            primitive's heights (m), speeds (m/s), settling cap and pause before the release
-            (frames), see PickPlaceConfig.
+        lift_height, place_height, lift_speed, move_speed, lay_distance, max_settle_frames,
+            hold_frames: the primitive's heights (m), speeds (m/s), slanted descent (m), settling
+            cap and pause before the release (frames), see PickPlaceConfig.
         render_mode: None or "rgb_array" (frames of `render_resolution` pixels with the action).
         arch: Taichi backend, used only if the program has not called ti.init itself.
     """
@@ -316,11 +317,12 @@ class ClothUnfoldEnv(_PublicViews, gym.Env):
     def __init__(self, category: str | None = "shirt", tasks=None, resolution: int = 128,
                  max_steps: int = 10, reward: str = "threshold", sim_config: SimConfig | None = None,
                  lift_height: float = 0.25, place_height: float = 0.04, lift_speed: float = 0.5,
-                 move_speed: float = 0.3, max_settle_frames: int = 90, hold_frames: int = 0,
-                 render_mode: str | None = None, render_resolution: int = 256, arch: str = "cpu"):
+                 move_speed: float = 0.3, lay_distance: float = 0.2, max_settle_frames: int = 90,
+                 hold_frames: int = 0, render_mode: str | None = None, render_resolution: int = 256,
+                 arch: str = "cpu"):
         self._setup(1, render_mode, category, tasks, resolution, max_steps, reward, sim_config,
-                    lift_height, place_height, lift_speed, move_speed, max_settle_frames,
-                    hold_frames, render_resolution, arch)
+                    lift_height, place_height, lift_speed, move_speed, lay_distance,
+                    max_settle_frames, hold_frames, render_resolution, arch)
         self.observation_space = self._episodes.single_observation_space
         self.action_space = self._episodes.single_action_space
 
@@ -376,7 +378,8 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
                  resolution: int = 128, max_steps: int = 10, reward: str = "threshold",
                  sim_config: SimConfig | None = None, lift_height: float = 0.25,
                  place_height: float = 0.04, lift_speed: float = 0.5, move_speed: float = 0.3,
-                 max_settle_frames: int = 90, hold_frames: int = 0, render_mode: str | None = None,
+                 lay_distance: float = 0.2, max_settle_frames: int = 90, hold_frames: int = 0,
+                 render_mode: str | None = None,
                  render_resolution: int = 256, arch: str = "cpu",
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
         if int(num_envs) != num_envs or num_envs < 1:
@@ -386,7 +389,7 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
             raise ValueError(f"autoreset_mode must be one of {[m.value for m in modes]}, got {autoreset_mode!r}")
         self.metadata = {**self.metadata, "autoreset_mode": AutoresetMode(autoreset_mode)}
         self._setup(int(num_envs), render_mode, category, tasks, resolution, max_steps, reward,
-                    sim_config, lift_height, place_height, lift_speed, move_speed,
+                    sim_config, lift_height, place_height, lift_speed, move_speed, lay_distance,
                     max_settle_frames, hold_frames, render_resolution, arch)
         self.num_envs = int(num_envs)
         self.single_observation_space = self._episodes.single_observation_space

@@ -15,16 +15,17 @@ from .sim import ClothSim, SimConfig
 class PickPlaceConfig:
     """Heights and speeds of the primitive (the gripper eases in and out of every segment).
 
-    Opening at once, 4 cm up, lets the cloth piled round the grasped point shove it a few
-    centimetres as the pile relaxes (`bench/sim.py` place_* rows; the reference opens 8 cm above the
-    pile). `place_height=0.012, hold_frames=20` (down to one thickness, then still for 1/3 s) lands
-    it a median 2.1 cm away on the default shirt instead of 4.6 cm, at about 1.5x the wall time
-    per action (pressing the pile fills neighbour lists to 140 entries, within the default capacity).
-    Not the default yet (README, Known limitations)."""
+    The gripper comes down on a slant over the last `lay_distance` of the move, so the cloth
+    hanging below it is laid down behind the place point. Lowered straight down, the hanging cloth
+    buckles into a fold under the gripper, which tips the grasped point a few centimetres past the
+    place point once it opens (`bench/sim.py` place_* rows: default shirt a median 4.8 cm off with
+    `lay_distance=0`, 1.6 cm with 0.2 m). The reference lowers straight down and opens 8 cm above
+    the pile. `hold_frames` keeps the gripper still before it opens, while the pile settles."""
     lift_height: float = 0.25      # m above the table while carrying
     place_height: float = 0.04     # m above the table where the gripper opens, >= the cloth thickness
     lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)
     move_speed: float = 0.3        # m/s, mean horizontal speed while carrying
+    lay_distance: float = 0.2      # m of the move over which the gripper descends (0: straight down)
     max_settle_frames: int = 90    # frames of settling at most after the release
     gripper: int = 0               # which gripper of the simulator does the work
     hold_frames: int = 0           # frames the gripper stays still before it opens, while the pile settles
@@ -35,6 +36,8 @@ class PickPlaceConfig:
                              f"{self.lift_height}")
         if not (self.lift_speed > 0 and self.move_speed > 0):
             raise ValueError(f"speeds must be > 0, got lift {self.lift_speed}, move {self.move_speed}")
+        if not (np.isfinite(self.lay_distance) and self.lay_distance >= 0):
+            raise ValueError(f"lay_distance must be a finite length >= 0 m, got {self.lay_distance}")
         if self.max_settle_frames < 0:
             raise ValueError(f"max_settle_frames must be >= 0, got {self.max_settle_frames}")
         if isinstance(self.hold_frames, bool) or not (isinstance(self.hold_frames, (int, np.integer))
@@ -66,13 +69,19 @@ def segment(a: np.ndarray, b: np.ndarray, speed: float, frame_dt: float) -> np.n
 
 def gripper_path(start: np.ndarray, place_xy: np.ndarray, config: PickPlaceConfig,
                  frame_dt: float) -> np.ndarray:
-    """Waypoints per frame (T, 3) from the grasp point: up, across, down, then still."""
+    """Waypoints per frame (T, 3) from the grasp point: up, across, down on a slant over the last
+    `lay_distance` of the move (all of it if the move is shorter), then still."""
     lift_top = np.array([start[0], start[1], max(config.lift_height, start[2])])
-    above_place = np.array([place_xy[0], place_xy[1], lift_top[2]])
+    move = np.asarray(place_xy, dtype=np.float64) - lift_top[:2]
+    length = np.linalg.norm(move)
+    carried = 0.0 if length == 0 else max(0.0, 1.0 - config.lay_distance / length)
+    descent_top = np.array([*(lift_top[:2] + carried * move), lift_top[2]])
     lowered = np.array([place_xy[0], place_xy[1], config.place_height])
-    return np.concatenate([segment(start, lift_top, config.lift_speed, frame_dt),
-                           segment(lift_top, above_place, config.move_speed, frame_dt),
-                           segment(above_place, lowered, config.lift_speed, frame_dt),
+    slant = lowered - descent_top  # it takes as long as the slower of its vertical and horizontal parts
+    slant_seconds = max(-slant[2] / config.lift_speed, np.linalg.norm(slant[:2]) / config.move_speed)
+    carry = segment(lift_top, descent_top, config.move_speed, frame_dt) if carried > 0 else np.zeros((0, 3))
+    return np.concatenate([segment(start, lift_top, config.lift_speed, frame_dt), carry,
+                           segment(descent_top, lowered, np.linalg.norm(slant) / slant_seconds, frame_dt),
                            np.repeat(lowered[None], config.hold_frames, axis=0)])
 
 

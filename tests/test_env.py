@@ -140,6 +140,8 @@ def test_bad_construction(tasks, tmp_path):
         ClothUnfoldEnv(category="towel", tasks=tasks, place_height=0.005)
     with pytest.raises(ValueError, match="hold_frames must be an integer"):
         ClothUnfoldEnv(category="towel", tasks=tasks, hold_frames=-1)
+    with pytest.raises(ValueError, match="lay_distance must be a finite length"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, lay_distance=float("nan"))
     with pytest.raises(FileNotFoundError, match="python -m taichi_cloth.tasks"):
         ClothUnfoldEnv(category="towel", tasks=tmp_path / "none.npz")
     with pytest.raises(RuntimeError, match="reset"):

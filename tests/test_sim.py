@@ -203,6 +203,30 @@ def test_grasp_follows_gripper(towel, towel_sim):
         assert error < 1e-3
 
 
+def test_gripper_path_lays_the_cloth_down_on_a_slant():
+    start, place = np.array([0.1, 0.05, 0.01]), np.array([-0.25, 0.05])
+    config = PickPlaceConfig()
+    path = gripper_path(start, place, config, CFG.frame_dt)
+    np.testing.assert_allclose(path[-1], [place[0], place[1], config.place_height])
+    top = path[:, 2] >= config.lift_height - 1e-12
+    descent = path[np.flatnonzero(top)[-1]:]  # from the last point at lift height down
+    np.testing.assert_allclose(descent[0, 0] - place[0], config.lay_distance)
+    along = (descent[:, 0] - place[0]) / config.lay_distance  # 1 -> 0 while z falls to place_height
+    np.testing.assert_allclose(along, (descent[:, 2] - config.place_height)
+                               / (config.lift_height - config.place_height), atol=1e-9)
+    # the slant takes as long as its slower part: 0.2 m across at 0.3 m/s (0.21 m down at 0.5 m/s)
+    assert len(descent) - 1 == int(np.ceil(config.lay_distance / config.move_speed / CFG.frame_dt))
+    straight = gripper_path(start, place, PickPlaceConfig(lay_distance=0.0), CFG.frame_dt)
+    lowering = straight[np.flatnonzero(straight[:, 2] >= config.lift_height - 1e-12)[-1]:]
+    np.testing.assert_allclose(lowering[:, :2], np.tile(place, (len(lowering), 1)))
+    short = gripper_path(start, place, PickPlaceConfig(lay_distance=1.0), CFG.frame_dt)
+    assert np.flatnonzero(short[:, 2] >= config.lift_height - 1e-12)[-1] == np.argmax(short[:, 2])
+    np.testing.assert_allclose(short[np.argmax(short[:, 2]), :2], start[:2])  # a short move: all slant
+    holding = gripper_path(start, place, PickPlaceConfig(hold_frames=5), CFG.frame_dt)
+    np.testing.assert_allclose(holding[-6:], np.tile(path[-1], (6, 1)))  # arrives, then holds still
+    assert len(holding) == len(path) + 5
+
+
 def test_placed_point_lands_near_place_point(towel, towel_sim):
     sim = towel_sim
     sim.reset()
@@ -211,14 +235,7 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     assert sim.grasp(0, pick)[0] >= 1
     held = sim.grip.to_numpy()[0] == 0
     start = sim.positions()[0, held].mean(axis=0)
-    config = PickPlaceConfig()
-    path = gripper_path(sim.gripper_positions()[0, 0], place[0], config, CFG.frame_dt)
-    np.testing.assert_allclose(path[-1], [place[0, 0], place[0, 1], config.place_height])
-    holding = gripper_path(sim.gripper_positions()[0, 0], place[0], PickPlaceConfig(hold_frames=5),
-                           CFG.frame_dt)
-    np.testing.assert_allclose(holding[-6:], np.tile(path[-1], (6, 1)))  # arrives, then holds still
-    assert len(holding) == len(path) + 5
-    for target in path:
+    for target in gripper_path(sim.gripper_positions()[0, 0], place[0], PickPlaceConfig(), CFG.frame_dt):
         sim.move_gripper(0, target[None])
         sim.step()
     # at the release the gripper has put the held particles exactly there ...
@@ -226,14 +243,13 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     np.testing.assert_allclose(offset[:2], place[0] - pick[0], atol=1e-3)
     sim.release(0)
     assert sim.settle(max_frames=90)[0] < 90, "the placed towel did not come to rest"
-    # ... then the cloth piled round it relaxes and may shove it (`bench/sim.py` place_* rows): the
-    # default release, 4 cm up at once, lands this point 2.1 cm away (the issue asks 2 cm; README,
-    # Known limitations); lowered to one thickness and held still first, it lands within 2 cm
+
+    # ... and after settling the point lies within 2 cm of it
     def error():
         return np.linalg.norm((sim.positions()[0, held].mean(axis=0) - start)[:2] - (place[0] - pick[0]))
 
     print(f"placed point off by {error() * 100:.1f} cm after settling")
-    assert error() < 0.03
+    assert error() < 0.02
     sim.reset()
     lower_and_hold = PickPlaceConfig(place_height=CFG.thickness, hold_frames=20)
     assert pick_and_place(sim, pick, place, lower_and_hold)["settled"][0]
@@ -261,15 +277,17 @@ def test_neighbour_search_does_not_change_the_physics():
 
 
 def test_default_capacity_holds_a_pressed_pile():
-    """The default shirt laid on itself (the place_shirt case of bench/sim.py that overflowed the
-    old capacity): the gripper presses the held layer into the pile and lists grow past 96 entries.
-    The default capacity holds them; with 96 the same action misses contacts."""
+    """The default shirt laid on itself (a place_shirt case of bench/sim.py that overflowed the
+    old capacity), lowered to one thickness and held there: the gripper presses the held layer into
+    the pile and lists grow past 96 entries. The default capacity holds them; with 96 the same
+    action misses contacts."""
     garment = make_garment("shirt", seed=0)
     pick, place = np.array([[0.18, -0.052]]), np.array([[0.1233, 0.1236]])
+    pressing = PickPlaceConfig(place_height=CFG.thickness, hold_frames=20)
     overflowed = []
     for capacity in (96, CFG.max_neighbors):
         sim = ClothSim(garment, batch=1, config=SimConfig(max_neighbors=capacity))
-        assert pick_and_place(sim, pick, place)["grasped"][0]
+        assert pick_and_place(sim, pick, place, pressing)["grasped"][0]
         overflowed.append(bool(sim.neighbor_overflows()[0]))
     assert overflowed == [True, False]
 
@@ -405,6 +423,9 @@ def test_bad_inputs(towel, towel_sim):
     for bad in (-1, 2.5):
         with pytest.raises(ValueError, match="hold_frames"):
             PickPlaceConfig(hold_frames=bad)
+    for bad in (-0.1, np.nan, np.inf):
+        with pytest.raises(ValueError, match="lay_distance"):
+            PickPlaceConfig(lay_distance=bad)
 
 
 def test_render_mask_matches_coverage():
