@@ -19,7 +19,7 @@ class PickPlaceConfig:
     hanging below it is laid down behind the place point. Lowered straight down, the hanging cloth
     buckles into a fold under the gripper, which tips the grasped point a few centimetres past the
     place point once it opens (`bench/sim.py` place_* rows: default shirt a median 4.8 cm off with
-    `lay_distance=0`, 1.6 cm with 0.2 m). The reference lowers straight down and opens 8 cm above
+    `lay_distance=0`, 1.7 cm with 0.2 m). The reference lowers straight down and opens 8 cm above
     the pile. `hold_frames` keeps the gripper still before it opens, while the pile settles."""
     lift_height: float = 0.25      # m above the table while carrying
     place_height: float = 0.04     # m above the table where the gripper opens, >= the cloth thickness
@@ -59,10 +59,10 @@ def smoothstep(t: np.ndarray) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def segment(a: np.ndarray, b: np.ndarray, speed: float, frame_dt: float) -> np.ndarray:
-    """Per-frame points (T, 3) from `a` (excluded) to `b` (included) at mean `speed`, eased."""
+def segment(a: np.ndarray, b: np.ndarray, seconds: float, frame_dt: float) -> np.ndarray:
+    """Per-frame points (T, 3) from `a` (excluded) to `b` (included) in about `seconds`, eased."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    n = max(1, int(np.ceil(np.linalg.norm(b - a) / speed / frame_dt)))
+    n = max(1, int(np.ceil(seconds / frame_dt)))
     s = smoothstep(np.arange(1, n + 1) / n)[:, None]
     return a + s * (b - a)
 
@@ -70,19 +70,21 @@ def segment(a: np.ndarray, b: np.ndarray, speed: float, frame_dt: float) -> np.n
 def gripper_path(start: np.ndarray, place_xy: np.ndarray, config: PickPlaceConfig,
                  frame_dt: float) -> np.ndarray:
     """Waypoints per frame (T, 3) from the grasp point: up, across, down on a slant over the last
-    `lay_distance` of the move (all of it if the move is shorter), then still."""
+    `lay_distance` of the move (all of it if the move is shorter), then still. Each leg takes as
+    long as the slower of its vertical part at `lift_speed` and its horizontal part at `move_speed`."""
+    def leg(a, b):
+        seconds = max(abs(b[2] - a[2]) / config.lift_speed, np.linalg.norm(b[:2] - a[:2]) / config.move_speed)
+        return segment(a, b, seconds, frame_dt)
+
+    place_xy = np.asarray(place_xy, dtype=np.float64)
     lift_top = np.array([start[0], start[1], max(config.lift_height, start[2])])
-    move = np.asarray(place_xy, dtype=np.float64) - lift_top[:2]
+    move = place_xy - lift_top[:2]
     length = np.linalg.norm(move)
-    carried = 0.0 if length == 0 else max(0.0, 1.0 - config.lay_distance / length)
-    descent_top = np.array([*(lift_top[:2] + carried * move), lift_top[2]])
+    lay = min(config.lay_distance, length)
+    descent_top = np.array([*(place_xy - lay / length * move if lay > 0 else place_xy), lift_top[2]])
     lowered = np.array([place_xy[0], place_xy[1], config.place_height])
-    slant = lowered - descent_top  # it takes as long as the slower of its vertical and horizontal parts
-    slant_seconds = max(-slant[2] / config.lift_speed, np.linalg.norm(slant[:2]) / config.move_speed)
-    carry = segment(lift_top, descent_top, config.move_speed, frame_dt) if carried > 0 else np.zeros((0, 3))
-    return np.concatenate([segment(start, lift_top, config.lift_speed, frame_dt), carry,
-                           segment(descent_top, lowered, np.linalg.norm(slant) / slant_seconds, frame_dt),
-                           np.repeat(lowered[None], config.hold_frames, axis=0)])
+    return np.concatenate([leg(start, lift_top), leg(lift_top, descent_top) if lay < length else np.zeros((0, 3)),
+                           leg(descent_top, lowered), np.repeat(lowered[None], config.hold_frames, axis=0)])
 
 
 def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
