@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -64,6 +65,7 @@ class CheckpointPolicy:
             raise ValueError(f"checkpoint {path}: its weights do not fit the architecture it records "
                              f"({str(e).splitlines()[0]}); the file is damaged or edited, train it again") from e
         self.logit_scale = float(ckpt["config"].get("logit_scale", 1.0))
+        self.pick_place = ckpt.get("pick_place")  # the primitive it was trained with (None: not recorded)
         self.distribution = f"softmax({self.logit_scale:g} x score)"
         self.device = device
 
@@ -421,11 +423,19 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> dict:
     from tqdm import tqdm
+    from taichi_cloth.primitive import PickPlaceConfig
     from taichi_cloth.sim import init_taichi
+    from train import pick_place_changes
     args = parse_args(argv)
     files = task_files(args.tasks, args.categories, args.episodes)
     init_taichi(args.arch, offline_cache=True)
     policies = dict(zip(args.policies, load_policies(args.policies, args.seed, args.preset, args.device)))
+    primitive = asdict(PickPlaceConfig())
+    for spec, policy in policies.items():
+        changed = pick_place_changes(getattr(policy, "pick_place", None), primitive)
+        if changed:
+            print(f"note: {spec} was trained with other pick-and-place settings ({changed}); it is "
+                  "evaluated with this code's", file=sys.stderr)
     table, started = {}, time.perf_counter()
     with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
         for category, path in files.items():
@@ -441,7 +451,7 @@ def main(argv=None) -> dict:
     text = markdown(table, args.episodes)
     print(text)
     out = {"policies": args.policies, "episodes": args.episodes, "max_steps": args.max_steps, "seed": args.seed,
-           "num_envs": args.num_envs, "tasks": {c: str(p) for c, p in files.items()},
+           "num_envs": args.num_envs, "tasks": {c: str(p) for c, p in files.items()}, "pick_place": primitive,
            "wall_s": round(time.perf_counter() - started, 1), "results": table}
     for path, content in ((args.json, json.dumps(out, indent=1)), (args.markdown, text)):
         if path:  # written whole or not at all

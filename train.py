@@ -244,6 +244,14 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
+def pick_place_changes(recorded: dict | None, now: dict) -> str:
+    """'lay_distance 0.0 -> 0.2, ...' where the recorded primitive settings differ from `now`; '' where
+    they agree or none were recorded (files from before the record)."""
+    if recorded is None:
+        return ""
+    return ", ".join(f"{k} {recorded.get(k)} -> {v}" for k, v in now.items() if recorded.get(k) != v)
+
+
 def check_architecture(ckpt: dict, args: Args, path) -> None:
     mismatched = {k: (ckpt["config"][k], getattr(args, k)) for k in ARCHITECTURE
                   if ckpt["config"][k] != getattr(args, k)}
@@ -405,7 +413,8 @@ class Run:
                 "preset": self.args.preset, "config": asdict(self.args), "step": self.global_step,
                 "rounds": self.rounds, "actor": _cpu_state(self.actor),
                 "critic": _cpu_state(self.critic) if self.critic is not None else None,
-                "unet": asdict(self.unet_config), "maps": asdict(self.maps.config)}
+                "unet": asdict(self.unet_config), "maps": asdict(self.maps.config),
+                "pick_place": asdict(self.envs.pick_place)}
 
     def save(self) -> None:
         """runs/<name>/checkpoint.pt (the policy, small) and resume-rank<r>.pt (everything else)."""
@@ -413,6 +422,7 @@ class Run:
         if self.rank == 0:
             save_atomic(self.checkpoint(), self.run_dir / "checkpoint.pt")
         state = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": asdict(self.args),
+                 "pick_place": asdict(self.envs.pick_place),
                  "preset": self.args.preset, "step": self.step, "global_step": self.global_step,
                  "rounds": self.rounds, "grad_updates": self.grad_updates, "actor": _cpu_state(self.actor),
                  "critic": _cpu_state(self.critic) if self.critic is not None else None,
@@ -428,6 +438,10 @@ class Run:
         check_architecture(state, self.args, path)
         if state["config"]["stage"] != self.args.stage:
             raise ValueError(f"{path} is a {state['config']['stage']} run, not {self.args.stage}")
+        changed = pick_place_changes(state.get("pick_place"), asdict(self.envs.pick_place))
+        if changed:
+            raise ValueError(f"{path} was played with other pick-and-place settings ({changed}): resume with "
+                             "the code that started the run, or start a new run with --name")
         self.actor.load_state_dict(state["actor"])
         if self.critic is not None:
             self.critic.load_state_dict(state["critic"])

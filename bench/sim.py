@@ -7,11 +7,12 @@
 Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
 self-collision on. Then `hang_*` rows: the largest edge strain of a towel held at a corner and a
 shirt held at a sleeve cuff for 2 s, at several particle spacings. Then `place_*` rows: how far the
-grasped point ends from where the gripper put it, over random pick-and-places, and in how many of
-them a neighbour list overflowed (contacts missed; should be 0). Then `tasks_*` rows, one per
-shipped test task file (no simulation; categories without one are skipped): over its settled piles,
-the median and range of the number of edges stretched by more than 10%, the median of each pile's
-99th percentile of edge strain, and the range of each pile's largest strain.
+grasped point ends from where the gripper put it, over random pick-and-places (also lowered
+straight down, `*_straight_down`), and in how many of them a neighbour list overflowed (contacts
+missed; should be 0). Then `tasks_*` rows, one per shipped test task file (no simulation;
+categories without one are skipped): over its settled piles, the median and range of the number of
+edges stretched by more than 10%, the median of each pile's 99th percentile of edge strain, and the
+range of each pile's largest strain.
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
   constraint stage (serial sweeps), next to a bare serial Gauss-Seidel distance loop in Taichi over
@@ -43,7 +44,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_cloth.garments import CATEGORIES, make_garment, make_square
-from taichi_cloth.primitive import pick_and_place
+from taichi_cloth.primitive import PickPlaceConfig, pick_and_place
 from taichi_cloth.sim import ClothSim, SimConfig, color_constraints, edge_strains, init_taichi
 from taichi_cloth.tasks import default_task_file, load_tasks
 
@@ -263,32 +264,35 @@ def hanging_rows() -> list[dict]:
 
 def placement_rows(cases: int = 48) -> list[dict]:
     """Where the grasped point ends: random pick-and-places (10-30 cm) of the flat garment, each
-    from the rest pose; the distance, after settling, from where the gripper put it."""
+    from the rest pose; the distance, after settling, from where the gripper put it. With the
+    default slanted descent, then lowered straight down (`lay_distance=0`) on the same cases."""
     rows = []
     for category, spacing in (("towel", 0.03), ("shirt", 0.015)):
         g = make_garment(category, seed=0, spacing=spacing)
         sim = ClothSim(g, batch=1, config=SimConfig())
-        rng = np.random.default_rng(0)
-        errors, overflows = [], 0
-        for _ in range(cases):
-            sim.reset()
-            pick = g.rest_positions[rng.integers(g.n_particles), :2].astype(np.float64)
-            angle, length = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.3)
-            place = np.clip(pick + length * np.array([np.cos(angle), np.sin(angle)]), -0.5, 0.5)
-            sim.grasp(0, pick[None])
-            held = sim.grip.to_numpy()[0] == 0
-            sim.release(0)
-            start = sim.positions()[0, held].mean(axis=0)
-            pick_and_place(sim, pick[None], place[None])
-            moved = sim.positions()[0, held].mean(axis=0) - start
-            errors.append(float(np.linalg.norm(moved[:2] - (place - pick))))
-            overflows += int(sim.neighbor_overflows()[0])
-        errors = np.array(errors)
-        rows.append({"scene": f"place_{category}", "spacing": spacing, "cases": cases,
-                     "placement_error_cm_median": round(100 * float(np.median(errors)), 1),
-                     "placement_error_cm_max": round(100 * float(errors.max()), 1),
-                     "within_2cm": int((errors < 0.02).sum()),
-                     "neighbor_overflows": overflows})
+        for name, pick_place in (("", PickPlaceConfig()), ("_straight_down", PickPlaceConfig(lay_distance=0.0))):
+            rng = np.random.default_rng(0)
+            errors, overflows = [], 0
+            for _ in range(cases):
+                sim.reset()
+                pick = g.rest_positions[rng.integers(g.n_particles), :2].astype(np.float64)
+                angle, length = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.3)
+                place = np.clip(pick + length * np.array([np.cos(angle), np.sin(angle)]), -0.5, 0.5)
+                sim.grasp(0, pick[None])
+                held = sim.grip.to_numpy()[0] == 0
+                sim.release(0)
+                start = sim.positions()[0, held].mean(axis=0)
+                pick_and_place(sim, pick[None], place[None], pick_place)
+                moved = sim.positions()[0, held].mean(axis=0) - start
+                errors.append(float(np.linalg.norm(moved[:2] - (place - pick))))
+                overflows += int(sim.neighbor_overflows()[0])
+            errors = np.array(errors)
+            rows.append({"scene": f"place_{category}{name}", "spacing": spacing, "cases": cases,
+                         "lay_distance": pick_place.lay_distance,
+                         "placement_error_cm_median": round(100 * float(np.median(errors)), 1),
+                         "placement_error_cm_max": round(100 * float(errors.max()), 1),
+                         "within_2cm": int((errors < 0.02).sum()),
+                         "neighbor_overflows": overflows})
     return rows
 
 
@@ -324,7 +328,7 @@ def main():
     config = SimConfig()
     square = make_square(side=0.5, n=64)
     rows = []
-    # lift 0.25 m, move 0.3 m, lower, hold, release, settle
+    # lift 0.25 m, move 0.3 m, lower on a slant, release, settle
     rows.append(bench_scene("square64", square, config, args.envs, arch, np.array([0.15, 0.0]),
                             np.array([-0.15, 0.0])))
     rows.append(bench_scene("shirt", make_garment("shirt"), config, args.envs, arch, np.array([0.2, 0.05]),

@@ -6,8 +6,9 @@
     python -m taichi_cloth.demo --gui                                     # live in Taichi's GGUI
 
 Every physical parameter of `SimConfig` and every setting of the pick-and-place (`PickPlaceConfig`:
-heights, speeds, the slanted descent, the pause before the release) is a flag (`--help` lists them), so a student can
-change one and see what it does. Outputs go to `outputs/demo_<category>.{png,mp4}`.
+heights, speeds, the slanted descent, the pause before the release) is a flag (`--help` lists them),
+so a student can change one and see what it does (`--lay-distance 0` lowers straight down). Outputs
+go to `outputs/demo_<category>.{png,mp4}`.
 """
 import argparse
 import dataclasses

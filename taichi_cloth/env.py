@@ -269,6 +269,11 @@ class _PublicViews:
         return self._episodes.garment
 
     @property
+    def pick_place(self) -> PickPlaceConfig:
+        """The pick-and-place settings every step runs with (training checkpoints record them)."""
+        return self._episodes.pick_place
+
+    @property
     def workspace(self) -> float:
         """Side of the square workspace the camera sees, metres (centred at the origin)."""
         return self._episodes.workspace
@@ -379,8 +384,7 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
                  sim_config: SimConfig | None = None, lift_height: float = 0.25,
                  place_height: float = 0.04, lift_speed: float = 0.5, move_speed: float = 0.3,
                  lay_distance: float = 0.2, max_settle_frames: int = 90, hold_frames: int = 0,
-                 render_mode: str | None = None,
-                 render_resolution: int = 256, arch: str = "cpu",
+                 render_mode: str | None = None, render_resolution: int = 256, arch: str = "cpu",
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")

@@ -23,8 +23,8 @@ class PickPlaceConfig:
     the pile. `hold_frames` keeps the gripper still before it opens, while the pile settles."""
     lift_height: float = 0.25      # m above the table while carrying
     place_height: float = 0.04     # m above the table where the gripper opens, >= the cloth thickness
-    lift_speed: float = 0.5        # m/s, mean vertical speed (lift and lower)
-    move_speed: float = 0.3        # m/s, mean horizontal speed while carrying
+    lift_speed: float = 0.5        # m/s, mean vertical speed (a slanted leg: the slower of its two parts)
+    move_speed: float = 0.3        # m/s, mean horizontal speed
     lay_distance: float = 0.2      # m of the move over which the gripper descends (0: straight down)
     max_settle_frames: int = 90    # frames of settling at most after the release
     gripper: int = 0               # which gripper of the simulator does the work
@@ -36,7 +36,7 @@ class PickPlaceConfig:
                              f"{self.lift_height}")
         if not (self.lift_speed > 0 and self.move_speed > 0):
             raise ValueError(f"speeds must be > 0, got lift {self.lift_speed}, move {self.move_speed}")
-        if not (np.isfinite(self.lay_distance) and self.lay_distance >= 0):
+        if isinstance(self.lay_distance, bool) or not (np.isfinite(self.lay_distance) and self.lay_distance >= 0):
             raise ValueError(f"lay_distance must be a finite length >= 0 m, got {self.lay_distance}")
         if self.max_settle_frames < 0:
             raise ValueError(f"max_settle_frames must be >= 0, got {self.max_settle_frames}")
@@ -60,7 +60,8 @@ def smoothstep(t: np.ndarray) -> np.ndarray:
 
 
 def segment(a: np.ndarray, b: np.ndarray, seconds: float, frame_dt: float) -> np.ndarray:
-    """Per-frame points (T, 3) from `a` (excluded) to `b` (included) in about `seconds`, eased."""
+    """Per-frame points (T, 3) from `a` (excluded) to `b` (included), eased, over `seconds`
+    rounded up to whole frames (at least one)."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     n = max(1, int(np.ceil(seconds / frame_dt)))
     s = smoothstep(np.arange(1, n + 1) / n)[:, None]
@@ -81,10 +82,13 @@ def gripper_path(start: np.ndarray, place_xy: np.ndarray, config: PickPlaceConfi
     move = place_xy - lift_top[:2]
     length = np.linalg.norm(move)
     lay = min(config.lay_distance, length)
-    descent_top = np.array([*(place_xy - lay / length * move if lay > 0 else place_xy), lift_top[2]])
+    descent_top = np.append(place_xy - lay / length * move if lay > 0 else place_xy, lift_top[2])
     lowered = np.array([place_xy[0], place_xy[1], config.place_height])
-    return np.concatenate([leg(start, lift_top), leg(lift_top, descent_top) if lay < length else np.zeros((0, 3)),
-                           leg(descent_top, lowered), np.repeat(lowered[None], config.hold_frames, axis=0)])
+    legs = [leg(start, lift_top)]
+    if lay < length:  # a leg of no length would still take a frame
+        legs.append(leg(lift_top, descent_top))
+    legs += [leg(descent_top, lowered), np.repeat(lowered[None], config.hold_frames, axis=0)]
+    return np.concatenate(legs)
 
 
 def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,

@@ -206,7 +206,8 @@ def _draw_attempt(garment: Garment, seed: int, attempt: int, easy_fraction: floa
     else:
         end = np.array([pinch[0], pinch[1], rng.uniform(*HARD_LIFT)])
     return {"kind": KIND_EASY if easy else KIND_HARD, "start": start, "pinch": pinch,
-            "path": segment(pinch, end, np.linalg.norm(end - pinch) / LIFT_SPEED, frame_dt), "hang": not easy,
+            "path": segment(pinch, end, np.linalg.norm(end - pinch) / LIFT_SPEED, frame_dt),
+            "hang": not easy,
             "slide": rng.uniform(-TRANSLATION, TRANSLATION, size=2)}
 
 

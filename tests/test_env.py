@@ -142,6 +142,8 @@ def test_bad_construction(tasks, tmp_path):
         ClothUnfoldEnv(category="towel", tasks=tasks, hold_frames=-1)
     with pytest.raises(ValueError, match="lay_distance must be a finite length"):
         ClothUnfoldEnv(category="towel", tasks=tasks, lay_distance=float("nan"))
+    with pytest.raises(ValueError, match="lay_distance must be a finite length"):
+        ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, lay_distance=-0.1)
     with pytest.raises(FileNotFoundError, match="python -m taichi_cloth.tasks"):
         ClothUnfoldEnv(category="towel", tasks=tmp_path / "none.npz")
     with pytest.raises(RuntimeError, match="reset"):

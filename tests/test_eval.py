@@ -3,6 +3,7 @@ hand-written one, results that do not depend on batching or pictures, the pictur
 line end to end, and the bad inputs named (on a coarse towel)."""
 import json
 import shutil
+from dataclasses import asdict
 
 import cv2
 import numpy as np
@@ -15,6 +16,7 @@ from policy.figures import FRAME_SIZE
 from policy.maps import observation_tensors
 from taichi_cloth.env import ClothUnfoldEnv
 from taichi_cloth.garments import make_garment
+from taichi_cloth.primitive import PickPlaceConfig
 from taichi_cloth.render import Camera
 from taichi_cloth.tasks import default_task_file, generate_tasks, load_tasks
 
@@ -189,6 +191,15 @@ def test_command_line_writes_json_and_markdown(towel, tmp_path):
     assert len(saved["results"]["pretrained"]["towel"]["per_episode"]["final"]) == 2
     table = (tmp_path / "r.md").read_text()
     assert "| policy | towel |" in table and "Cloth Funnels-P (stage 1, greedy)" in table
+    assert saved["pick_place"] == asdict(PickPlaceConfig())
+
+
+def test_a_checkpoint_trained_with_another_primitive_is_noted(towel, tmp_path, capsys):
+    old = edited_checkpoint(tmp_path, "old.pt", pick_place={**asdict(PickPlaceConfig()), "lay_distance": 0.0})
+    evaluation.main(["--policy", f"clothppo,{old}", "--tasks", str(towel), "--episodes", "1", "--max-steps", "1"])
+    notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
+    assert notes == [f"note: {old} was trained with other pick-and-place settings (lay_distance 0.0 -> 0.2); "
+                     "it is evaluated with this code's"]  # the shipped one records none: no note
 
 
 def test_defaults_are_the_shipped_clothppo_on_the_five_test_sets():
@@ -202,7 +213,7 @@ def edited_checkpoint(tmp_path, name, **changes):
     ckpt = train.load_checkpoint(evaluation.CHECKPOINTS / "clothppo.pt")
     for key, value in changes.items():
         if isinstance(value, dict):
-            ckpt[key] = {**ckpt[key], **value}
+            ckpt[key] = {**ckpt.get(key, {}), **value}
         elif value is None:
             del ckpt[key]
         else:

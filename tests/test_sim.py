@@ -203,25 +203,34 @@ def test_grasp_follows_gripper(towel, towel_sim):
         assert error < 1e-3
 
 
-def test_gripper_path_lays_the_cloth_down_on_a_slant():
-    start, place = np.array([0.1, 0.05, 0.01]), np.array([-0.25, 0.05])
+def test_gripper_path_descends_on_a_slant():
     config = PickPlaceConfig()
+    start, place = np.array([0.1, 0.05, 0.01]), np.array([-0.2, -0.35])
+    unit = (place - start[:2]) / np.linalg.norm(place - start[:2])
+
+    def descent(path):  # from the last point at lift height down
+        return path[np.flatnonzero(path[:, 2] >= config.lift_height - 1e-12)[-1]:]
+
     path = gripper_path(start, place, config, CFG.frame_dt)
     np.testing.assert_allclose(path[-1], [place[0], place[1], config.place_height])
-    top = path[:, 2] >= config.lift_height - 1e-12
-    descent = path[np.flatnonzero(top)[-1]:]  # from the last point at lift height down
-    np.testing.assert_allclose(descent[0, 0] - place[0], config.lay_distance)
-    along = (descent[:, 0] - place[0]) / config.lay_distance  # 1 -> 0 while z falls to place_height
-    np.testing.assert_allclose(along, (descent[:, 2] - config.place_height)
+    slant = descent(path)
+    np.testing.assert_allclose(slant[0, :2], place - config.lay_distance * unit)
+    back = (place - slant[:, :2]) @ unit / config.lay_distance  # 1 -> 0 while z falls to place_height
+    np.testing.assert_allclose(back, (slant[:, 2] - config.place_height)
                                / (config.lift_height - config.place_height), atol=1e-9)
+    np.testing.assert_allclose((place - slant[:, :2]) @ [-unit[1], unit[0]], 0.0, atol=1e-12)
     # the slant takes as long as its slower part: 0.2 m across at 0.3 m/s (0.21 m down at 0.5 m/s)
-    assert len(descent) - 1 == int(np.ceil(config.lay_distance / config.move_speed / CFG.frame_dt))
-    straight = gripper_path(start, place, PickPlaceConfig(lay_distance=0.0), CFG.frame_dt)
-    lowering = straight[np.flatnonzero(straight[:, 2] >= config.lift_height - 1e-12)[-1]:]
-    np.testing.assert_allclose(lowering[:, :2], np.tile(place, (len(lowering), 1)))
+    assert len(slant) - 1 == int(np.ceil(config.lay_distance / config.move_speed / CFG.frame_dt))
+    straight = descent(gripper_path(start, place, PickPlaceConfig(lay_distance=0.0), CFG.frame_dt))
+    np.testing.assert_allclose(straight[:, :2], np.tile(place, (len(straight), 1)))
     short = gripper_path(start, place, PickPlaceConfig(lay_distance=1.0), CFG.frame_dt)
-    assert np.flatnonzero(short[:, 2] >= config.lift_height - 1e-12)[-1] == np.argmax(short[:, 2])
-    np.testing.assert_allclose(short[np.argmax(short[:, 2]), :2], start[:2])  # a short move: all slant
+    np.testing.assert_allclose(descent(short)[0], [start[0], start[1], config.lift_height])  # all slant
+    assert np.all(np.diff(descent(short)[:, 2]) < 0), "a short move holds no still frame at the top"
+    high = np.array([0.1, 0.05, 0.4])  # grasped above the lift height: it carries at that height
+    assert gripper_path(high, place, config, CFG.frame_dt)[:, 2].max() == high[2]
+    on_the_spot = gripper_path(start, start[:2], config, CFG.frame_dt)
+    assert np.isfinite(on_the_spot).all()
+    np.testing.assert_allclose(on_the_spot[:, :2], np.tile(start[:2], (len(on_the_spot), 1)))
     holding = gripper_path(start, place, PickPlaceConfig(hold_frames=5), CFG.frame_dt)
     np.testing.assert_allclose(holding[-6:], np.tile(path[-1], (6, 1)))  # arrives, then holds still
     assert len(holding) == len(path) + 5
@@ -243,8 +252,8 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     np.testing.assert_allclose(offset[:2], place[0] - pick[0], atol=1e-3)
     sim.release(0)
     assert sim.settle(max_frames=90)[0] < 90, "the placed towel did not come to rest"
-
-    # ... and after settling the point lies within 2 cm of it
+    # ... and after settling the point lies within 2 cm of it (1.1 cm; lowered straight down,
+    # `lay_distance=0`, 2.1 cm: the cloth hanging below the gripper buckles under it)
     def error():
         return np.linalg.norm((sim.positions()[0, held].mean(axis=0) - start)[:2] - (place[0] - pick[0]))
 
@@ -423,7 +432,7 @@ def test_bad_inputs(towel, towel_sim):
     for bad in (-1, 2.5):
         with pytest.raises(ValueError, match="hold_frames"):
             PickPlaceConfig(hold_frames=bad)
-    for bad in (-0.1, np.nan, np.inf):
+    for bad in (-0.1, np.nan, np.inf, True):
         with pytest.raises(ValueError, match="lay_distance"):
             PickPlaceConfig(lay_distance=bad)
 
@@ -455,7 +464,8 @@ def test_flat_garment_coverage_is_one(category):
 
 def test_demo_refuses_out_of_range_flags(capsys):
     from taichi_cloth import demo
-    for flags, message in ((["--hold-frames", "-1"], "hold_frames"), (["--substeps", "0"], "substeps")):
+    for flags, message in ((["--hold-frames", "-1"], "hold_frames"), (["--substeps", "0"], "substeps"),
+                           (["--lay-distance", "nan"], "lay_distance")):
         with pytest.raises(SystemExit) as exit_info:
             demo.main(flags)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err

@@ -3,6 +3,7 @@ subprocesses, on a tiny towel), exact resume, safe checkpoint loading and data-p
 import json
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 import torch
 
 import train
+from taichi_cloth.primitive import PickPlaceConfig
 from policy.maps import ActionMapConfig, ActionMaps
 from policy.unet import UNet, UNetConfig
 
@@ -104,6 +106,7 @@ def test_both_stages_run_end_to_end(tmp_path, towel_tasks):
     assert out["steps"] >= 8 and out["rounds"] >= 2
     ckpt = train.load_checkpoint(tmp_path / "pre" / "checkpoint.pt")
     assert ckpt["stage"] == "pretrain" and ckpt["config"]["width"] == 4 and ckpt["step"] == out["steps"]
+    assert ckpt["pick_place"] == asdict(PickPlaceConfig())  # the primitive it was trained with
     tags = scalar_tags(tmp_path / "pre")
     assert {"charts/coverage_final", "charts/coverage_delta", "charts/percent_positive", "charts/SPS",
             "charts/episodic_return", "losses/value_loss", "observation/action"} <= tags
@@ -137,6 +140,17 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, towel_tasks):
     assert whole["step"] == split["step"] and whole["rounds"] == split["rounds"]
     for key, value in whole["actor"].items():
         assert torch.equal(value, split["actor"][key]), key
+    # a resume file played with another primitive (say, from older code) is refused, and left as it was
+    resume = tmp_path / "split" / "resume-rank0.pt"
+    state = torch.load(resume, weights_only=True)
+    state["pick_place"]["lay_distance"] = 0.0
+    torch.save(state, resume)
+    before = resume.read_bytes()
+    again = subprocess.run([sys.executable, str(ROOT / "train.py"), "pretrain", "--name", "split", "--total-steps",
+                            "12", "--resume", *TINY, "--tasks", str(towel_tasks), "--runs-dir", str(tmp_path)],
+                           capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert again.returncode != 0 and "lay_distance 0.0 -> 0.2" in again.stderr
+    assert resume.read_bytes() == before
 
 
 def test_checkpoints_never_run_code(tmp_path):
