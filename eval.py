@@ -12,9 +12,11 @@ mean delta coverage (final - initial) / percent positive (share of actions that 
 coverage); then the mean best coverage over each episode and a 95% confidence interval of the mean
 final coverage. `--visualise` draws, for the tasks it names, a strip of the episode of every
 policy (pick dot, place arrow, coverage) and its first step's action probabilities; `--mp4` adds
-videos. For one action space (--preset, or the first checkpoint's) the numbers do not depend on
---num-envs, --categories, --episodes or --visualise: the random policy draws every task's episode
-from its own stream, seeded by (seed, task).
+videos. The pick-and-place settings are those the first checkpoint was trained with (checkpoints
+record them; the shipped ones were trained lowering straight down), else the code's defaults;
+--lay-distance overrides the slant. For one action space (--preset, or the first checkpoint's) the
+numbers do not depend on --num-envs, --categories, --episodes or --visualise: the random policy
+draws every task's episode from its own stream, seeded by (seed, task).
 """
 import argparse
 import json
@@ -22,7 +24,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -164,6 +166,19 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
     return [reference if s == "random" else loaded[s] for s in specs]
 
 
+def table_pick_place(policies: dict, lay_distance: float | None = None):
+    """The pick-and-place settings of one table: those the first checkpoint was trained with (it
+    records them), else the code's defaults; `lay_distance` overrides that setting."""
+    from taichi_cloth.primitive import PickPlaceConfig
+    first = next((p for s, p in policies.items() if s != "random"), None)
+    recorded = getattr(first, "pick_place", None)
+    try:
+        config = PickPlaceConfig(**recorded) if recorded else PickPlaceConfig()
+        return config if lay_distance is None else replace(config, lay_distance=lay_distance)
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"pick-and-place settings {recorded} with lay_distance {lay_distance}: {e}") from e
+
+
 def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -> dict[str, Path]:
     """category -> test task file, each checked and holding at least `episodes` tasks. `tasks` is
     a folder of <category>-test.npz files (default assets/tasks/) or one task file, whose own
@@ -204,16 +219,18 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
 
 
 def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10, progress=None,
-             pictures: dict | None = None) -> dict:
+             pictures: dict | None = None, pick_place=None) -> dict:
     """Run the first `episodes` tasks of a file and return per-episode metrics. `pictures`, if
     given, maps task indices to empty lists; each receives one dict per step of that task's episode
     ({"frame", "world", "coverage", "index", "images", "mask"}: the state before the step, the
-    action, and the policy's input), then {"frame", "coverage"} of the final state."""
+    action, and the policy's input), then {"frame", "coverage"} of the final state. `pick_place`: the
+    primitive's settings (a PickPlaceConfig; default the code's)."""
     from policy.episodes import NO_VALID_PICK, play_episodes
     from taichi_cloth.env import ClothUnfoldVectorEnv
+    settings = {} if pick_place is None else {k: v for k, v in asdict(pick_place).items() if k != "gripper"}
     envs = ClothUnfoldVectorEnv(min(num_envs, episodes), category=None, tasks=tasks_path,
                                 resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled",
-                                render_resolution=RENDER_SIZE)
+                                render_resolution=RENDER_SIZE, **settings)
     B, pictures = envs.num_envs, {} if pictures is None else pictures
     policy.begin()
     out = {k: [] for k in ("task", "initial", "final", "best", "steps", "end_reason")}
@@ -385,6 +402,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--max-steps", type=int, default=10, help="steps per episode (the paper: 10)")
     parser.add_argument("--preset", default=None, help="action space of the table and the random policy (default: the first checkpoint's)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
+    parser.add_argument("--lay-distance", type=float, default=None,
+                        help="the primitive's slanted descent, m (default: what the first checkpoint was trained with)")
     parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"], help="Taichi backend of the simulator")
     parser.add_argument("--device", default="cpu", help="torch device of the networks: cpu or cuda")
     parser.add_argument("--json", default=None, help="write the results, per episode too, to this file")
@@ -423,19 +442,19 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> dict:
     from tqdm import tqdm
-    from taichi_cloth.primitive import PickPlaceConfig
     from taichi_cloth.sim import init_taichi
     from train import pick_place_changes
     args = parse_args(argv)
     files = task_files(args.tasks, args.categories, args.episodes)
     init_taichi(args.arch, offline_cache=True)
     policies = dict(zip(args.policies, load_policies(args.policies, args.seed, args.preset, args.device)))
-    primitive = asdict(PickPlaceConfig())
+    pick_place = table_pick_place(policies, args.lay_distance)
+    primitive = asdict(pick_place)
     for spec, policy in policies.items():
         changed = pick_place_changes(getattr(policy, "pick_place", None), primitive)
         if changed:
-            print(f"note: {spec} was trained with other pick-and-place settings ({changed}); it is "
-                  "evaluated with this code's", file=sys.stderr)
+            print(f"note: {spec} was trained with other pick-and-place settings than this table's "
+                  f"({changed})", file=sys.stderr)
     table, started = {}, time.perf_counter()
     with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
         for category, path in files.items():
@@ -443,7 +462,8 @@ def main(argv=None) -> dict:
             for spec, policy in policies.items():
                 bar.set_description(f"{spec} on {category}")
                 pictures[spec] = {t: [] for t in args.draw}
-                result = evaluate(policy, path, args.episodes, args.num_envs, args.max_steps, bar, pictures[spec])
+                result = evaluate(policy, path, args.episodes, args.num_envs, args.max_steps, bar, pictures[spec],
+                                  pick_place)
                 table.setdefault(spec, {})[category] = summarise(result)
             if args.draw:
                 for p in save_pictures(pictures, category, Path(args.out), policies, args.mp4):

@@ -191,15 +191,30 @@ def test_command_line_writes_json_and_markdown(towel, tmp_path):
     assert len(saved["results"]["pretrained"]["towel"]["per_episode"]["final"]) == 2
     table = (tmp_path / "r.md").read_text()
     assert "| policy | towel |" in table and "Cloth Funnels-P (stage 1, greedy)" in table
-    assert saved["pick_place"] == asdict(PickPlaceConfig())
+    # the table plays the primitive the first checkpoint was trained with (the shipped: straight down)
+    assert saved["pick_place"] == asdict(PickPlaceConfig(lay_distance=0.0))
 
 
-def test_a_checkpoint_trained_with_another_primitive_is_noted(towel, tmp_path, capsys):
-    old = edited_checkpoint(tmp_path, "old.pt", pick_place={**asdict(PickPlaceConfig()), "lay_distance": 0.0})
-    evaluation.main(["--policy", f"clothppo,{old}", "--tasks", str(towel), "--episodes", "1", "--max-steps", "1"])
-    notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
-    assert notes == [f"note: {old} was trained with other pick-and-place settings (lay_distance 0.0 -> 0.2); "
-                     "it is evaluated with this code's"]  # the shipped one records none: no note
+def test_the_table_plays_the_first_checkpoints_primitive(towel, tmp_path, capsys):
+    def run(*flags):
+        out = evaluation.main([*flags, "--tasks", str(towel), "--episodes", "2", "--max-steps", "2"])
+        notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
+        return out, notes
+
+    new = edited_checkpoint(tmp_path, "new.pt", pick_place=asdict(PickPlaceConfig()))
+    straight, notes = run("--policy", f"clothppo,{new}")
+    assert straight["pick_place"]["lay_distance"] == 0.0
+    assert notes == [f"note: {new} was trained with other pick-and-place settings than this table's "
+                     "(lay_distance 0.2 -> 0.0)"]
+    slant, notes = run("--policy", f"clothppo,{new}", "--lay-distance", "0.2")
+    assert slant["pick_place"] == asdict(PickPlaceConfig())
+    assert notes == ["note: clothppo was trained with other pick-and-place settings than this table's "
+                     "(lay_distance 0.0 -> 0.2)"]
+    assert straight["results"]["clothppo"] != slant["results"]["clothppo"]  # the envs did run them
+    alone, notes = run("--policy", "random")
+    assert alone["pick_place"] == asdict(PickPlaceConfig()) and notes == []  # no checkpoint: the code's
+    with pytest.raises(SystemExit, match="lay_distance"):
+        run("--policy", "clothppo", "--lay-distance", "-1")
 
 
 def test_defaults_are_the_shipped_clothppo_on_the_five_test_sets():
