@@ -51,7 +51,7 @@ class CheckpointPolicy:
     def __init__(self, path: str | Path, device: str = "cpu"):
         from policy.maps import ActionMapConfig, ActionMaps
         from policy.unet import UNet, UNetConfig
-        from train import load_checkpoint
+        from train import load_checkpoint, played_pick_place
         ckpt = load_checkpoint(path)
         if "unet" not in ckpt or "maps" not in ckpt:
             raise ValueError(f"{path} is a training resume file, not a policy: evaluate the "
@@ -67,7 +67,7 @@ class CheckpointPolicy:
             raise ValueError(f"checkpoint {path}: its weights do not fit the architecture it records "
                              f"({str(e).splitlines()[0]}); the file is damaged or edited, train it again") from e
         self.logit_scale = float(ckpt["config"].get("logit_scale", 1.0))
-        self.pick_place = ckpt.get("pick_place")  # the primitive it was trained with (None: not recorded)
+        self.pick_place = played_pick_place(ckpt)  # the primitive it was trained with
         self.distribution = f"softmax({self.logit_scale:g} x score)"
         self.device = device
 
@@ -167,11 +167,11 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
 
 
 def table_pick_place(policies: dict, lay_distance: float | None = None):
-    """The pick-and-place settings of one table: those the first checkpoint was trained with (it
-    records them), else the code's defaults; `lay_distance` overrides that setting."""
+    """The pick-and-place settings of one table: those the first checkpoint was trained with, else
+    (random alone) the code's defaults; `lay_distance` overrides that setting."""
     from taichi_cloth.primitive import PickPlaceConfig
     first = next((p for s, p in policies.items() if s != "random"), None)
-    recorded = getattr(first, "pick_place", None)
+    recorded = None if first is None else first.pick_place
     try:
         config = PickPlaceConfig(**recorded) if recorded else PickPlaceConfig()
         return config if lay_distance is None else replace(config, lay_distance=lay_distance)
@@ -451,7 +451,7 @@ def main(argv=None) -> dict:
     pick_place = table_pick_place(policies, args.lay_distance)
     primitive = asdict(pick_place)
     for spec, policy in policies.items():
-        changed = pick_place_changes(getattr(policy, "pick_place", None), primitive)
+        changed = "" if spec == "random" else pick_place_changes(policy.pick_place, primitive)
         if changed:
             print(f"note: {spec} was trained with other pick-and-place settings than this table's "
                   f"({changed})", file=sys.stderr)

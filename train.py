@@ -60,6 +60,7 @@ class Args:
     width: int = field(default=8, metadata={"help": "UNet channels at full resolution"})
     depth: int = field(default=3, metadata={"help": "UNet down-samplings"})
     max_steps: int = field(default=10, metadata={"help": "steps per episode"})
+    lay_distance: float = field(default=0.2, metadata={"help": "the pick-and-place's slanted descent, m (0: straight down, as the shipped checkpoints)"})
     learning_rate: float = field(default=0.0, metadata={"help": "Adam learning rate (0 = 1e-3 in stage 1, 1e-4 in stage 2)"})
     # stage 1
     label: str = field(default="canonical", metadata={"help": "stage 1 label: canonical (alignment) or coverage (gain)"})
@@ -244,12 +245,16 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def pick_place_changes(recorded: dict | None, now: dict) -> str:
-    """'lay_distance 0.0 -> 0.2, ...' where the recorded primitive settings differ from `now`; '' where
-    they agree or none were recorded (files from before the record)."""
-    if recorded is None:
-        return ""
-    return ", ".join(f"{k} {recorded.get(k)} -> {v}" for k, v in now.items() if recorded.get(k) != v)
+def played_pick_place(state: dict) -> dict:
+    """The pick-and-place settings a checkpoint or resume file was played with. Files from before
+    the record were played with the defaults of then: the gripper lowered straight down."""
+    from taichi_cloth.primitive import PickPlaceConfig
+    return state.get("pick_place") or asdict(PickPlaceConfig(lay_distance=0.0))
+
+
+def pick_place_changes(played: dict, now: dict) -> str:
+    """'lay_distance 0.0 -> 0.2, ...' where the settings `played` differ from `now` ('' if none)."""
+    return ", ".join(f"{k} {played.get(k)} -> {v}" for k, v in now.items() if played.get(k) != v)
 
 
 def check_architecture(ckpt: dict, args: Args, path) -> None:
@@ -292,7 +297,7 @@ class Run:
         init_taichi(args.arch, seed=seed, offline_cache=True)
         self.envs = ClothUnfoldVectorEnv(args.num_envs, category=None, tasks=args.tasks,
                                          resolution=args.resolution, max_steps=args.max_steps,
-                                         autoreset_mode="Disabled")
+                                         lay_distance=args.lay_distance, autoreset_mode="Disabled")
         garment = self.envs.garment
         self.rest = garment.rest_positions.astype(np.float64)
         self.rest[:, :2] -= self.rest[:, :2].mean(axis=0)
@@ -438,7 +443,7 @@ class Run:
         check_architecture(state, self.args, path)
         if state["config"]["stage"] != self.args.stage:
             raise ValueError(f"{path} is a {state['config']['stage']} run, not {self.args.stage}")
-        changed = pick_place_changes(state.get("pick_place"), asdict(self.envs.pick_place))
+        changed = pick_place_changes(played_pick_place(state), asdict(self.envs.pick_place))
         if changed:
             raise ValueError(f"{path} was played with other pick-and-place settings ({changed}): resume with "
                              "the code that started the run, or start a new run with --name")

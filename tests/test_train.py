@@ -107,6 +107,7 @@ def test_both_stages_run_end_to_end(tmp_path, towel_tasks):
     ckpt = train.load_checkpoint(tmp_path / "pre" / "checkpoint.pt")
     assert ckpt["stage"] == "pretrain" and ckpt["config"]["width"] == 4 and ckpt["step"] == out["steps"]
     assert ckpt["pick_place"] == asdict(PickPlaceConfig())  # the primitive it was trained with
+    assert train.Args().lay_distance == PickPlaceConfig().lay_distance
     tags = scalar_tags(tmp_path / "pre")
     assert {"charts/coverage_final", "charts/coverage_delta", "charts/percent_positive", "charts/SPS",
             "charts/episodic_return", "losses/value_loss", "observation/action"} <= tags
@@ -151,6 +152,10 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, towel_tasks):
                            capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert again.returncode != 0 and "lay_distance 0.0 -> 0.2" in again.stderr
     assert resume.read_bytes() == before
+    del state["pick_place"]  # a file from before the record was played lowering straight down
+    torch.save(state, resume)
+    again = subprocess.run(again.args, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert again.returncode != 0 and "lay_distance 0.0 -> 0.2" in again.stderr
 
 
 def test_checkpoints_never_run_code(tmp_path):
@@ -180,6 +185,7 @@ def test_presets_and_arguments():
     assert paper.total_steps == 10_000 and paper.name == "ppo-paper-s0"
     with pytest.raises(SystemExit):
         train.parse_args(["pretrain", "--preset", "laptop"])
+    assert train.parse_args(["pretrain", "--lay-distance", "0"]).lay_distance == 0.0
 
 
 def test_two_ranks_train_data_parallel(tmp_path, towel_tasks):
