@@ -1,4 +1,7 @@
 """The ClothUnfold-v0 Gymnasium environment and its vector form, on a coarse towel."""
+import inspect
+from dataclasses import asdict
+
 import cv2
 import gymnasium as gym
 import numpy as np
@@ -9,6 +12,7 @@ import taichi_cloth  # noqa: F401  (registers ClothUnfold-v0)
 from taichi_cloth.env import (ClothUnfoldEnv, ClothUnfoldVectorEnv, EpisodeRecorder, coverage_reward,
                               record_episode)
 from taichi_cloth.garments import make_garment
+from taichi_cloth.primitive import PickPlaceConfig
 from taichi_cloth.tasks import generate_tasks
 
 RES = 32
@@ -278,3 +282,12 @@ def test_render_and_record(env, tmp_path):
         recorder = EpisodeRecorder(env)
         recorder.capture()
         recorder.save(tmp_path / "x.avi")
+
+
+def test_env_defaults_are_the_primitives():
+    # the constructors spell the primitive's settings out as keywords: their defaults must not drift
+    for cls in (ClothUnfoldEnv, ClothUnfoldVectorEnv):
+        parameters = inspect.signature(cls.__init__).parameters
+        for name, default in asdict(PickPlaceConfig()).items():
+            if name != "gripper":
+                assert parameters[name].default == default, (cls.__name__, name)
