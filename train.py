@@ -23,6 +23,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -319,6 +320,10 @@ class Run:
         if args.stage == "ppo" and args.init != "none" and not args.resume:
             ckpt = load_checkpoint(args.init)
             check_architecture(ckpt, args, args.init)
+            changed = pick_place_changes(played_pick_place(ckpt), asdict(self.envs.pick_place))
+            if changed and self.rank == 0:
+                print(f"note: {args.init} was trained with other pick-and-place settings ({changed}); "
+                      "fine-tuning it on this run's", file=sys.stderr)
             self.actor.load_state_dict(ckpt["actor"])
             self.critic.unet.load_state_dict(ckpt["actor"])  # the critic starts from a copy too
         parameters = list(self.actor.parameters()) + (list(self.critic.parameters()) if self.critic else [])

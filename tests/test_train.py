@@ -118,6 +118,13 @@ def test_both_stages_run_end_to_end(tmp_path, towel_tasks):
     assert not torch.equal(ft["actor"]["head.weight"], ckpt["actor"]["head.weight"])  # it learned
     assert {"losses/policy_loss", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance",
             "losses/entropy", "observation/action_probability"} <= scalar_tags(tmp_path / "ft")
+    # fine-tuning a checkpoint on another primitive than it was trained with is allowed, with a note
+    other = subprocess.run([sys.executable, str(ROOT / "train.py"), "ppo", "--name", "ft-straight", "--init",
+                            str(tmp_path / "pre" / "checkpoint.pt"), "--lay-distance", "0", *TINY, "--total-steps",
+                            "2", "--tasks", str(towel_tasks), "--runs-dir", str(tmp_path)],
+                           capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert other.returncode == 0, other.stderr[-3000:]
+    assert "other pick-and-place settings (lay_distance 0.2 -> 0.0)" in other.stderr
     run_train("ppo", "--name", "scratch", "--init", "none", "--total-steps", "4", runs=tmp_path, tasks=towel_tasks)
     before = (tmp_path / "pre" / "checkpoint.pt").read_bytes()
     again = subprocess.run([sys.executable, str(ROOT / "train.py"), "pretrain", "--name", "pre", *TINY,
