@@ -61,7 +61,7 @@ class Args:
     width: int = field(default=8, metadata={"help": "UNet channels at full resolution"})
     depth: int = field(default=3, metadata={"help": "UNet down-samplings"})
     max_steps: int = field(default=10, metadata={"help": "steps per episode"})
-    lay_distance: float = field(default=0.2, metadata={"help": "the pick-and-place's slanted descent, m (0: straight down, as the shipped checkpoints)"})
+    lay_distance: float = field(default=0.2, metadata={"help": "the pick-and-place's slanted descent, m (0: straight down)"})
     learning_rate: float = field(default=0.0, metadata={"help": "Adam learning rate (0 = 1e-3 in stage 1, 1e-4 in stage 2)"})
     # stage 1
     label: str = field(default="canonical", metadata={"help": "stage 1 label: canonical (alignment) or coverage (gain)"})

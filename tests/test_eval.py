@@ -191,8 +191,8 @@ def test_command_line_writes_json_and_markdown(towel, tmp_path):
     assert len(saved["results"]["pretrained"]["towel"]["per_episode"]["final"]) == 2
     table = (tmp_path / "r.md").read_text()
     assert "| policy | towel |" in table and "Cloth Funnels-P (stage 1, greedy)" in table
-    # the table plays the primitive the first checkpoint was trained with (the shipped: straight down)
-    assert saved["pick_place"] == asdict(PickPlaceConfig(lay_distance=0.0))
+    # the table plays the primitive the first checkpoint was trained with (the shipped: the slant)
+    assert saved["pick_place"] == asdict(PickPlaceConfig())
 
 
 def test_the_table_plays_the_first_checkpoints_primitive(towel, tmp_path, capsys):
@@ -201,16 +201,18 @@ def test_the_table_plays_the_first_checkpoints_primitive(towel, tmp_path, capsys
         notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note:")]
         return out, notes
 
-    new = edited_checkpoint(tmp_path, "new.pt", pick_place=asdict(PickPlaceConfig()))
-    straight, notes = run("--policy", f"clothppo,{new}")
-    assert straight["pick_place"]["lay_distance"] == 0.0
-    assert notes == [f"note: {new} was trained with other pick-and-place settings than this table's "
-                     "(lay_distance 0.2 -> 0.0)"]
-    slant, notes = run("--policy", f"clothppo,{new}", "--lay-distance", "0.2")
+    old = edited_checkpoint(tmp_path, "old.pt", pick_place=asdict(PickPlaceConfig(lay_distance=0.0)))
+    slant, notes = run("--policy", f"clothppo,{old}")
     assert slant["pick_place"] == asdict(PickPlaceConfig())
-    assert notes == ["note: clothppo was trained with other pick-and-place settings than this table's "
+    assert notes == [f"note: {old} was trained with other pick-and-place settings than this table's "
                      "(lay_distance 0.0 -> 0.2)"]
+    straight, notes = run("--policy", f"clothppo,{old}", "--lay-distance", "0")
+    assert straight["pick_place"] == asdict(PickPlaceConfig(lay_distance=0.0))
+    assert notes == ["note: clothppo was trained with other pick-and-place settings than this table's "
+                     "(lay_distance 0.2 -> 0.0)"]
     assert straight["results"]["clothppo"] != slant["results"]["clothppo"]  # the envs did run them
+    first, notes = run("--policy", f"{old},clothppo")
+    assert first["pick_place"]["lay_distance"] == 0.0 and len(notes) == 1  # the first checkpoint's
     alone, notes = run("--policy", "random")
     assert alone["pick_place"] == asdict(PickPlaceConfig()) and notes == []  # no checkpoint: the code's
     with pytest.raises(SystemExit, match="lay_distance"):
@@ -311,4 +313,5 @@ def test_shipped_checkpoints_load_safely_with_the_cpu_preset(name):
     assert policy.maps.shape[:2] == (train.PRESETS["cpu"]["rotations"], 3)
     ckpt = train.load_checkpoint(evaluation.CHECKPOINTS / f"{name}.pt")
     assert ckpt["preset"] == "cpu" and (ckpt["critic"] is None) == (name == "pretrained")
+    assert ckpt["pick_place"] == asdict(PickPlaceConfig())  # trained on the primitive the code plays by default
     assert (evaluation.CHECKPOINTS / f"{name}.pt").stat().st_size < 10e6
