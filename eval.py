@@ -14,9 +14,9 @@ final coverage. `--visualise` draws, for the tasks it names, a strip of the epis
 policy (pick dot, place arrow, coverage) and its first step's action probabilities; `--mp4` adds
 videos. The pick-and-place settings are those the first checkpoint was trained with (checkpoints
 record them; the shipped ones were trained with the defaults, the slant), else the code's
-defaults; --lay-distance overrides the slant (0: straight down). For one action space (--preset, or the first checkpoint's) the
-numbers do not depend on --num-envs, --categories, --episodes or --visualise: the random policy
-draws every task's episode from its own stream, seeded by (seed, task).
+defaults; --lay-distance overrides them (0: straight down). For one action space (--preset, or
+the first checkpoint's) the numbers do not depend on --num-envs, --categories, --episodes or
+--visualise: the random policy draws every task's episode from its own stream, seeded by (seed, task).
 """
 import argparse
 import json
