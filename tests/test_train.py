@@ -86,12 +86,17 @@ def towel_tasks(tmp_path_factory):
     return path
 
 
-def run_train(*args, runs, tasks, torchrun=False, timeout=300):
+def train_process(*args, runs, tasks, torchrun=False, timeout=300) -> subprocess.CompletedProcess:
     launcher = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2"] if torchrun else [sys.executable]
     cmd = launcher + [str(ROOT / "train.py"), *args, *TINY, "--tasks", str(tasks), "--runs-dir", str(runs)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return done
+
+
+def run_train(*args, **kwargs) -> dict:
+    """Train with the tiny settings; the run's closing JSON line."""
+    return json.loads(train_process(*args, **kwargs).stdout.strip().splitlines()[-1])
 
 
 def scalar_tags(run_dir: Path) -> set:
@@ -119,11 +124,8 @@ def test_both_stages_run_end_to_end(tmp_path, towel_tasks):
     assert {"losses/policy_loss", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance",
             "losses/entropy", "observation/action_probability"} <= scalar_tags(tmp_path / "ft")
     # fine-tuning a checkpoint on another primitive than it was trained with is allowed, with a note
-    other = subprocess.run([sys.executable, str(ROOT / "train.py"), "ppo", "--name", "ft-straight", "--init",
-                            str(tmp_path / "pre" / "checkpoint.pt"), "--lay-distance", "0", *TINY, "--total-steps",
-                            "2", "--tasks", str(towel_tasks), "--runs-dir", str(tmp_path)],
-                           capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert other.returncode == 0, other.stderr[-3000:]
+    other = train_process("ppo", "--name", "ft-straight", "--init", str(tmp_path / "pre" / "checkpoint.pt"),
+                          "--lay-distance", "0", "--total-steps", "2", runs=tmp_path, tasks=towel_tasks)
     assert "other pick-and-place settings (lay_distance 0.2 -> 0.0)" in other.stderr
     run_train("ppo", "--name", "scratch", "--init", "none", "--total-steps", "4", runs=tmp_path, tasks=towel_tasks)
     before = (tmp_path / "pre" / "checkpoint.pt").read_bytes()
