@@ -1,18 +1,18 @@
 """The GPU figures of issue 2 in one short run: the CUDA backend's physics next to the CPU's
-parallel solver on the same scene, then batched pick-and-place throughput of the default shirt.
+per_stage solver on the same scene, then batched pick-and-place throughput of the default shirt.
 
     python bench/gpu.py --json                                   # on a machine with CUDA
     python bench/gpu.py --json --arch cpu --batches 1,2          # the same code on the CPU (a dry run)
     python bench/gpu.py --json --arch gpu --category towel --spacing 0.05 --batches ""   # any GPU backend
 
 Rows:
-- `physics`: two garments (`--category`, default the shirt) in the parallel solver, dropped from
-  0.3 m for 60 frames, then one pick-and-place each; the largest and the median distance between
-  this arch's particles and those of the same run on the CPU's parallel solver (a subprocess),
-  after the drop and after the action, and the frames each took. Backends round floats
-  differently, so the two may agree after the drop and drift apart during the action (a contact
-  resolved a little differently can flip a fold). The row also reports whether the positions are
-  finite and the lowest height (the table is z = 0).
+- `physics`: two garments (`--category`, default the shirt) in the per_stage solver (one launch
+  per stage, the GPU's), dropped from 0.3 m for 60 frames, then one pick-and-place each; the
+  largest and the median distance between this arch's particles and those of the same run on the
+  CPU's per_stage solver (a subprocess), after the drop and after the action, and the frames each
+  took. Backends round floats differently, so the two may agree after the drop and drift apart
+  during the action (a contact resolved a little differently can flip a fold). The row also
+  reports whether the positions are finite and the lowest height (the table is z = 0).
 - `throughput`: B shirts in one simulator (the arch's default solver), each a pick-and-place of
   its own (picks and places up to 5 cm apart), best of two after a warm-up that compiles:
   `actions_per_s` = B / wall time of the batch (issue 2's target on a GPU: 100 actions/s or more
@@ -29,7 +29,6 @@ import time
 import numpy as np
 import taichi as ti
 
-from sim import dropped  # bench/sim.py's drop start
 from taichi_cloth.garments import CATEGORIES, DEFAULT_SPACING, make_garment
 from taichi_cloth.primitive import pick_and_place
 from taichi_cloth.sim import ClothSim, init_taichi
@@ -37,9 +36,16 @@ from taichi_cloth.sim import ClothSim, init_taichi
 PICK, PLACE = np.array([0.2, 0.05]), np.array([-0.1, 0.05])  # bench/sim.py's shirt action
 
 
+def dropped(garment, height=0.3):
+    """The rest pose `height` m up: bench/sim.py's drop start."""
+    x = garment.rest_positions.copy()
+    x[:, 2] += height
+    return x
+
+
 def physics_run(garment) -> dict:
     """Drop two garments, then one pick-and-place each; positions after each stage."""
-    sim = ClothSim(garment, batch=2, solver="parallel")
+    sim = ClothSim(garment, batch=2, solver="per_stage")
     sim.reset(dropped(garment))
     sim.step(60)
     dropped_x = sim.positions()

@@ -100,14 +100,15 @@ def bare_gauss_seidel(garment, colored: bool, sweeps: int = 200):
 
 @ti.data_oriented
 class TimedSim(ClothSim):
-    """The simulator with one extra kernel: its own XPBD constraint stage, swept n times."""
+    """The simulator with one extra kernel: its own XPBD constraint stage (stretch and bend, in
+    colour order), swept n times."""
 
     @ti.kernel
     def sweep_constraints(self, n: ti.i32):
         for _ in range(1):
             for _s in range(n):
                 for c in range(self.n_constraints):
-                    self.solve_distance(0, c, self.config.dt, 0)
+                    self.stretch_and_bend(0, c, self.config.dt, 0)
 
 
 def constraint_rates(garment, config, sweeps: int = 300) -> dict:
@@ -279,7 +280,7 @@ def placement_rows(cases: int = 48) -> list[dict]:
                 angle, length = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.3)
                 place = np.clip(pick + length * np.array([np.cos(angle), np.sin(angle)]), -0.5, 0.5)
                 sim.grasp(0, pick[None])
-                held = sim.grip.to_numpy()[0] == 0
+                held = sim.grippers.grip.to_numpy()[0] == 0
                 sim.release(0)
                 start = sim.positions()[0, held].mean(axis=0)
                 pick_and_place(sim, pick[None], place[None], pick_place)

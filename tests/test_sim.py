@@ -1,15 +1,20 @@
 """Physics invariants of the XPBD cloth simulator, on coarse garments so that the suite stays fast."""
+import dataclasses
+import hashlib
 import os
+import platform
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+import taichi as ti
 
 from taichi_cloth.garments import CATEGORIES, DEFAULT_SPACING, make_garment
 from taichi_cloth.primitive import PickPlaceConfig, gripper_path, pick_and_place
 from taichi_cloth.render import Renderer, flat_area
 from taichi_cloth.sim import ClothSim, ClothSimError, SimConfig, edge_strains, two_ring
+from taichi_cloth.tasks import default_task_file, load_tasks
 
 COARSE = 0.03   # m particle spacing for tests
 CFG = SimConfig()
@@ -31,8 +36,8 @@ def lifted(garment, height):
     return x
 
 
-def non_neighbour_min_distance(garment, x):
-    """Smallest distance between particles more than two mesh edges apart."""
+def non_neighbour_distances(garment, x):
+    """Distances between the particles more than two mesh edges apart."""
     n = garment.n_particles
     near = np.eye(n, dtype=bool)
     ring = two_ring(garment.edges(), n)
@@ -40,7 +45,17 @@ def non_neighbour_min_distance(garment, x):
     keep = ring.reshape(-1) < n
     near[rows[keep], ring.reshape(-1)[keep]] = True
     d = np.linalg.norm(x[:, None] - x[None], axis=2)
-    return d[~near].min()
+    return d[~near]
+
+
+def non_neighbour_min_distance(garment, x):
+    """Smallest distance between particles more than two mesh edges apart."""
+    return non_neighbour_distances(garment, x).min()
+
+
+def non_neighbour_pairs(garment, x, distance):
+    """Pairs of particles more than two mesh edges apart and closer than `distance`."""
+    return int((non_neighbour_distances(garment, x) < distance).sum()) // 2
 
 
 @pytest.mark.parametrize("category", CATEGORIES)
@@ -106,10 +121,10 @@ def test_edge_strains_measure_stretch(towel, towel_sim):
 def held_and_tethers(garment, sim):
     """Cloth 0's held particles, each particle's straight rest distance to the nearest of them,
     and its tether length."""
-    held = np.flatnonzero(sim.grip.to_numpy()[0] >= 0)
+    held = np.flatnonzero(sim.grippers.grip.to_numpy()[0] >= 0)
     r = garment.rest_positions
     straight = np.linalg.norm(r[:, None] - r[held][None], axis=2).min(axis=1)
-    return held, straight, sim.anchor_dist.to_numpy()[0]
+    return held, straight, sim.grippers.anchor_dist.to_numpy()[0]
 
 
 def test_tethers_are_rest_surface_distances(towel, towel_sim):
@@ -192,7 +207,7 @@ def test_grasp_follows_gripper(towel, towel_sim):
     sim.reset()
     pick = np.array([[0.1, 0.05]])
     assert sim.grasp(0, pick)[0] >= 1
-    held = sim.grip.to_numpy()[0] == 0
+    held = sim.grippers.grip.to_numpy()[0] == 0
     offsets = sim.positions()[0, held] - sim.gripper_positions()[0, 0]
     target = sim.gripper_positions()[0, 0]
     for k in range(30):
@@ -242,7 +257,7 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     pick = np.array([[0.1, 0.05]])
     place = np.array([[-0.15, -0.05]])
     assert sim.grasp(0, pick)[0] >= 1
-    held = sim.grip.to_numpy()[0] == 0
+    held = sim.grippers.grip.to_numpy()[0] == 0
     start = sim.positions()[0, held].mean(axis=0)
     for target in gripper_path(sim.gripper_positions()[0, 0], place[0], PickPlaceConfig(), CFG.frame_dt):
         sim.move_gripper(0, target[None])
@@ -330,24 +345,101 @@ def test_deterministic_and_batch_independent(towel):
     np.testing.assert_array_equal(batch.positions(), first)
 
 
-def test_parallel_solver_same_physics(towel):
-    serial = ClothSim(towel, batch=1, config=CFG, solver="serial")
-    parallel = ClothSim(towel, batch=2, config=CFG, solver="parallel")
-    for sim in (serial, parallel):
+def test_per_stage_flat_drop_equals_per_cloth(towel):
+    per_cloth = ClothSim(towel, batch=1, config=CFG, solver="per_cloth")
+    per_stage = ClothSim(towel, batch=2, config=CFG, solver="per_stage")
+    for sim in (per_cloth, per_stage):
         sim.reset(lifted(towel, 0.3))
         sim.step(60)
-    x = parallel.positions()
-    # graph colouring makes the parallel constraint sweep the serial one; on a flat drop the
-    # self-collision lists stay empty, so the two solvers agree bit for bit
-    np.testing.assert_array_equal(x[0], serial.positions()[0])
+    x = per_stage.positions()
+    # graph colouring makes the per-stage constraint sweep the per-cloth one; on a flat drop the
+    # self-collision lists stay empty, so the two schedules agree bit for bit
+    np.testing.assert_array_equal(x[0], per_cloth.positions()[0])
     np.testing.assert_array_equal(x[0], x[1])
     assert x[..., 2].min() > -1e-3 and x[..., 2].max() < 3 * CFG.thickness
-    # grasp, tethers and self-collision through the parallel kernels
-    result = pick_and_place(parallel, towel.rest_positions[[0, 5], :2].astype(np.float64),
+    # grasp, tethers and self-collision through the per-stage kernels
+    result = pick_and_place(per_stage, towel.rest_positions[[0, 5], :2].astype(np.float64),
                             np.array([[0.1, 0.1], [-0.1, 0.0]]))
     assert result["grasped"].all()
-    assert np.isfinite(parallel.positions()).all() and parallel.positions()[..., 2].min() > -1e-3
-    assert not parallel.neighbor_overflows().any()
+    assert np.isfinite(per_stage.positions()).all() and per_stage.positions()[..., 2].min() > -1e-3
+    assert not per_stage.neighbor_overflows().any()
+
+
+def test_per_stage_agrees_with_per_cloth_on_a_pile():
+    """On a pile the two schedules differ: self-collision is Gauss-Seidel in place per cloth and
+    Jacobi (gathered) per stage. From the first shirt test task (a settled crumpled pile, contacts
+    everywhere) both take the same short pick-and-place of its top particle and must agree as
+    physics. Over the first 8 tasks the two ended at most 0.032 apart in coverage, 21% in mean
+    height and a factor 2.2 in the largest edge strain (Jacobi is softer: lower piles, less
+    stretch), with no pair closer than 0.52 thickness; this task: 0.002, 7%, 1.5 and 0.64."""
+    tasks = load_tasks(default_task_file("shirt"), "shirt")
+    garment, start = tasks.garment, tasks.positions[:1]
+    area = flat_area(garment.rest_positions, garment.faces)
+    renderer = Renderer(garment.faces, garment.n_particles, batch=1, resolution=128)
+    pick = start[0, np.argmax(start[0, :, 2]), :2].astype(np.float64)[None]
+    short = PickPlaceConfig(lift_height=0.12, lay_distance=0.05, max_settle_frames=20)
+    in_contact = non_neighbour_pairs(garment, start[0], CFG.thickness)
+    assert in_contact > 500, f"only {in_contact} pairs in contact in the pile"
+    ends = {}
+    for solver in ("per_cloth", "per_stage"):
+        sim = ClothSim(garment, batch=1, config=tasks.sim_config, solver=solver)
+        sim.reset(start)
+        sim.step(3)
+        listed = int(sim.neighbors.count.to_numpy().sum())
+        assert pick_and_place(sim, pick, pick + [0.1, 0.05], short)["grasped"][0]
+        x = sim.positions()[0]
+        assert np.isfinite(x).all() and x[:, 2].min() > -1e-3
+        assert not sim.neighbor_overflows()[0]
+        gap = non_neighbour_min_distance(garment, x)
+        assert gap > 0.5 * CFG.thickness, f"{solver}: layers {gap * 1000:.1f} mm apart"
+        ends[solver] = {"listed": listed, "coverage": renderer.coverage(sim.x, area)[0],
+                        "height": x[:, 2].mean(), "strain": sim.edge_strain()[0]}
+        print(solver, {k: round(float(v), 4) for k, v in ends[solver].items()})
+    a, b = ends["per_cloth"], ends["per_stage"]
+    # per_stage lists each pair with both of its particles, per_cloth once
+    assert a["listed"] > 5000 and abs(b["listed"] / (2 * a["listed"]) - 1) < 0.05
+    assert abs(a["coverage"] - b["coverage"]) < 0.05
+    assert 1 / 1.25 < a["height"] / b["height"] < 1.25
+    assert max(a["strain"], b["strain"]) < 0.6 and 1 / 2.5 < a["strain"] / b["strain"] < 2.5
+
+
+# sha256 of the float32 positions after the drop and after the pick-and-place of
+# test_positions_match_pinned_hashes, taken on the simulator before it was split into modules
+# (x86-64, Taichi 1.7.4, x64 backend). The two schedules differ after the fold: its contacts are
+# resolved Gauss-Seidel per cloth, Jacobi per stage.
+PINNED = {
+    "per_cloth": ("34f1e32ac6aab08047d00e118a6828046156af849a7fc58ca582e8549e99694e",
+                  "15df9ad91bc32129eb0b6498159505eeed963a3e6f6860bd1c86d437f176fee6"),
+    "per_stage": ("34f1e32ac6aab08047d00e118a6828046156af849a7fc58ca582e8549e99694e",
+                  "62bcd3d9d5169fff809212a1078015f7bbad168951386d6278df852641b09737"),
+}
+
+
+@pytest.mark.parametrize("solver", sorted(PINNED))
+def test_positions_match_pinned_hashes(solver):
+    """A tilted drop and a short pick-and-place that folds a side of the coarse shirt onto itself
+    (grasp, tethers, self-collision, table friction, release, settling) give, bit for bit, the
+    positions pinned in PINNED: refactoring the simulator must not change a number. A deliberate
+    physics change updates the pin (run with -s: the test prints the new hashes). Float bits
+    differ between CPUs, backends and compilers, so the pin holds for x86-64, Taichi 1.7.4 and its
+    x64 backend only; the test skips elsewhere."""
+    if (platform.machine() != "x86_64" or ti.lang.impl.current_cfg().arch != ti.x64
+            or ti.__version__ != (1, 7, 4)):
+        arch = ti.lang.impl.current_cfg().arch.name
+        pytest.skip("the float bits are pinned for x86-64 with Taichi 1.7.4's x64 backend, not "
+                    f"{platform.machine()} with Taichi {ti.__version__}'s {arch}")
+    garment = make_garment("shirt", seed=0, spacing=COARSE)
+    sim = ClothSim(garment, batch=1, config=SimConfig(), solver=solver)
+    x = garment.rest_positions.copy()
+    x[:, 2] += 0.1 + 0.3 * np.clip(x[:, 0], 0, None)
+    sim.reset(x)
+    sim.step(20)
+    hashes = [hashlib.sha256(sim.positions().tobytes()).hexdigest()]
+    fold = PickPlaceConfig(lift_height=0.1, lay_distance=0.05, max_settle_frames=15)
+    assert pick_and_place(sim, np.array([[0.15, 0.0]]), np.array([[-0.02, 0.02]]), fold)["grasped"][0]
+    hashes.append(hashlib.sha256(sim.positions().tobytes()).hexdigest())
+    print(solver, hashes)
+    assert tuple(hashes) == PINNED[solver]
 
 
 def test_two_grippers_and_regrasp(towel, towel_sim):
@@ -361,10 +453,11 @@ def test_two_grippers_and_regrasp(towel, towel_sim):
     sim.move_gripper(0, lift[0][None])
     sim.move_gripper(1, lift[1][None])
     sim.step(10)
-    held = sim.grip.to_numpy()[0]
+    held = sim.grippers.grip.to_numpy()[0]
     assert np.allclose(sim.positions()[0, held >= 0, 2], towel.rest_positions[held >= 0, 2] + 0.1, atol=1e-3)
     sim.release(1)
-    assert (sim.grip.to_numpy()[0] == 1).sum() == 0 and (sim.grip.to_numpy()[0] == 0).sum() >= 1
+    grip = sim.grippers.grip.to_numpy()[0]
+    assert (grip == 1).sum() == 0 and (grip == 0).sum() >= 1
     sim.step(30)
     assert np.isfinite(sim.positions()).all()
     sim.reset()
@@ -420,11 +513,13 @@ def test_bad_inputs(towel, towel_sim):
         pick_and_place(sim, np.zeros((1, 2)), np.full((1, 2), np.inf))
     with pytest.raises(ValueError, match="below the cloth thickness"):
         pick_and_place(sim, np.zeros((1, 2)), np.zeros((1, 2)), PickPlaceConfig(place_height=0.005))
-    assert (sim.grip.to_numpy() == -1).all(), "a refused call must not hold anything"
+    assert (sim.grippers.grip.to_numpy() == -1).all(), "a refused call must not hold anything"
     np.testing.assert_array_equal(sim.positions(), before)
     for bad in ({"substeps": 0}, {"thickness": 0.0}, {"damping": -1.0}, {"max_grippers": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             SimConfig(**bad)
+    with pytest.raises(ValueError, match="renamed 'serial' -> 'per_cloth'"):
+        ClothSim(towel, solver="serial")
     with pytest.raises(ValueError, match="place_height"):
         PickPlaceConfig(place_height=0.3)
     with pytest.raises(ValueError, match="speeds"):
@@ -460,6 +555,12 @@ def test_flat_garment_coverage_is_one(category):
     c, s = np.cos(0.7), np.sin(0.7)
     x = garment.rest_positions @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]], np.float32) + [0.1, -0.08, 0]
     assert renderer.coverage(x, area)[0] == pytest.approx(1.0, abs=0.01)
+
+
+def test_every_config_field_has_help():
+    # the demo's flags take their help from the fields (`taichi_cloth.cli.param`)
+    for field in dataclasses.fields(SimConfig):
+        assert field.metadata.get("help"), f"SimConfig.{field.name} has no help text"
 
 
 def test_demo_refuses_out_of_range_flags(capsys):

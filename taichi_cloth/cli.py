@@ -1,0 +1,58 @@
+"""Command-line flags from dataclasses: one flag per field, typed and defaulted from the field, with
+the help text the field carries (`param`). `python -m taichi_cloth.demo`, `train.py` and `eval.py`
+build their flags with it.
+
+    @dataclass(frozen=True)
+    class Config:
+        substeps: int = param(10, "substeps per frame")
+
+    add_flags(parser, Config)                 # --substeps N
+    config = from_flags(parser.parse_args(), Config)
+"""
+import argparse
+import dataclasses
+import types
+import typing
+
+
+def param(default, help: str):
+    """A dataclass field with a default and a one-line help text (with its unit)."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def field_type(field: dataclasses.Field) -> type:
+    """The field's type, with `X | None` read as X (None then means "unset")."""
+    kind = field.type
+    if isinstance(kind, str):
+        kind = {"int": int, "float": float, "str": str, "bool": bool}.get(kind.split("|")[0].strip(), str)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        kind = next(a for a in typing.get_args(kind) if a is not type(None))
+    return kind
+
+
+def add_flags(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tuple[str, ...] = (),
+              only_given: bool = False) -> None:
+    """One flag per field of dataclass `cls` but `skip` (`--prefix-field-name`); bools take
+    `--flag/--no-flag`. With `only_given`, a flag that is not given leaves no attribute behind, so
+    the caller can tell a given value from a default (train.py's presets fill the rest)."""
+    for field in dataclasses.fields(cls):
+        if field.name in skip:
+            continue
+        flag = "--" + (prefix + field.name).replace("_", "-")
+        default = argparse.SUPPRESS if only_given else field.default
+        help_text = field.metadata.get("help", "")
+        if not only_given:
+            help_text += " (default: %(default)s)"
+        kind = field_type(field)
+        if kind is bool:
+            parser.add_argument(flag, dest=prefix + field.name, action=argparse.BooleanOptionalAction,
+                                default=default, help=field.metadata.get("help", ""))
+        else:
+            parser.add_argument(flag, dest=prefix + field.name, type=kind, default=default,
+                                help=help_text)
+
+
+def from_flags(args: argparse.Namespace, cls, prefix: str = "", skip: tuple[str, ...] = ()):
+    """The dataclass from its flags (see `add_flags`); the `skip` fields keep their defaults."""
+    return cls(**{f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls)
+                  if f.name not in skip})

@@ -1,0 +1,168 @@
+"""How `ClothSim` runs a frame: the two schedules of its substep.
+
+Both are built from one ordered list of stage names (`sim.SUBSTEP`): a schedule has a method of
+each stage's name that runs `ClothSim`'s `ti.func` of that name over what the stage loops over
+(particles, constraints in colour order, or contact pairs). Adding a stage is adding its name to
+the list, its `ti.func` to ClothSim and its loop to both schedules here.
+"""
+import taichi as ti
+
+
+def check_stages(schedule, stages) -> None:
+    missing = [stage for stage in stages if not callable(getattr(schedule, stage, None))]
+    if missing:
+        raise ValueError(f"{type(schedule).__name__} has no loop for the stages {missing}")
+
+
+@ti.data_oriented
+class PerCloth:
+    """One kernel per frame (the CPU's schedule). Its outermost loop runs over cloths, one per
+    thread; each cloth runs the stages one after another, each a serial loop over its particles or
+    constraints (Gauss-Seidel). Each stage method takes (cloth b, dt, substep time t)."""
+
+    def __init__(self, sim, stages: tuple[str, ...]):
+        check_stages(self, stages)
+        self.sim, self.stages = sim, stages
+
+    @ti.kernel
+    def frame(self, stats: ti.types.ndarray(), targets: ti.types.ndarray()):
+        sim = self.sim
+        dt = sim.config.dt
+        # Taichi runs a parallel loop of a few iterations on one thread, so the loop spans
+        # (cloth, particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
+        for b, first in ti.ndrange(sim.batch, sim.n_particles):
+            if first == 0:
+                sim.begin_frame(b, targets)
+            if first == 0 and sim.active[b]:
+                for s in range(sim.config.substeps):
+                    t = (s + 1.0) / sim.config.substeps
+                    for stage in ti.static(self.stages):
+                        ti.static(getattr(self, stage))(b, dt, t)
+            if first == 0:
+                sim.end_frame(b, stats)
+
+    @ti.func
+    def predict(self, b, dt, t):
+        for i in range(self.sim.n_particles):
+            self.sim.predict(b, i, dt, t)
+
+    @ti.func
+    def stretch_and_bend(self, b, dt, t):
+        for it in range(self.sim.config.iterations):
+            for c in range(self.sim.n_constraints):
+                self.sim.stretch_and_bend(b, c, dt, it)
+
+    @ti.func
+    def tether(self, b, dt, t):
+        for i in range(self.sim.n_particles):
+            self.sim.tether(b, i)
+
+    @ti.func
+    def self_collision(self, b, dt, t):
+        sim = self.sim
+        if ti.static(sim.config.self_collision):
+            for i in range(sim.n_particles):
+                sim.x_sweep[b, i] = sim.x[b, i]  # the contacts: pairs closer than thickness here
+            sim.neighbors.refresh(b)
+            for i in range(sim.n_particles):
+                sim.self_collision_gauss_seidel(b, i)
+
+    @ti.func
+    def table_contact(self, b, dt, t):
+        for i in range(self.sim.n_particles):
+            self.sim.table_contact(b, i)
+
+    @ti.func
+    def update_velocity(self, b, dt, t):
+        for i in range(self.sim.n_particles):
+            self.sim.update_velocity(b, i, dt)
+
+
+@ti.data_oriented
+class PerStage:
+    """One parallel launch per stage (a GPU's schedule): particles (or the constraints of one
+    colour) of all cloths at once. Each stage method takes the substep time t (only predict
+    uses it)."""
+
+    def __init__(self, sim, stages: tuple[str, ...]):
+        check_stages(self, stages)
+        self.sim, self.stages = sim, stages
+
+    def frame(self, stats, targets):
+        self.begin_frame(targets)
+        for s in range(self.sim.config.substeps):
+            t = (s + 1.0) / self.sim.config.substeps
+            for stage in self.stages:
+                getattr(self, stage)(t)
+        self.end_frame(stats)
+
+    @ti.kernel
+    def begin_frame(self, targets: ti.types.ndarray()):
+        """ClothSim.begin_frame, its particle loop spread over threads."""
+        sim = self.sim
+        for b in range(sim.batch):
+            sim.grippers.take_targets(b, targets)
+        for b, i in sim.x:
+            sim.x_frame[b, i] = sim.x[b, i]
+
+    @ti.kernel
+    def end_frame(self, stats: ti.types.ndarray()):
+        for b in range(self.sim.batch):  # a thread per cloth, its particles in a serial loop (no atomics)
+            self.sim.end_frame(b, stats)
+
+    @ti.kernel
+    def predict(self, t: ti.f32):
+        sim = self.sim
+        for b, i in sim.x:
+            if sim.active[b]:
+                sim.predict(b, i, sim.config.dt, t)
+
+    def stretch_and_bend(self, t):
+        offsets = self.sim.color_offsets
+        for it in range(self.sim.config.iterations):
+            for k in range(len(offsets) - 1):
+                self.color(offsets[k], offsets[k + 1], it)
+
+    @ti.kernel
+    def color(self, start: ti.i32, end: ti.i32, it: ti.i32):
+        sim = self.sim
+        for b, c in ti.ndrange(sim.batch, (start, end)):
+            if sim.active[b]:
+                sim.stretch_and_bend(b, c, sim.config.dt, it)
+
+    @ti.kernel
+    def tether(self, t: ti.f32):
+        sim = self.sim
+        for b, i in sim.x:
+            if sim.active[b]:
+                sim.tether(b, i)
+
+    def self_collision(self, t):
+        if self.sim.config.self_collision:
+            self.sim.neighbors.refresh_all(self.sim.active)
+            self.gather_contacts()
+
+    @ti.kernel
+    def gather_contacts(self):
+        sim = self.sim
+        for b, i in sim.x:
+            if sim.active[b] and sim.w[b, i] > 0.0:
+                sim.self_collision_jacobi(b, i)
+        for b, i in sim.x:
+            if sim.active[b]:
+                sim.x[b, i] = sim.x[b, i] + sim.dx[b, i]
+                sim.dx[b, i] = ti.Vector([0.0, 0.0, 0.0])
+
+    @ti.kernel
+    def table_contact(self, t: ti.f32):
+        sim = self.sim
+        for b, i in sim.x:
+            if sim.active[b]:
+                sim.table_contact(b, i)
+
+    @ti.kernel
+    def update_velocity(self, t: ti.f32):
+        sim = self.sim
+        for b, i in sim.x:
+            if sim.active[b]:
+                sim.update_velocity(b, i, sim.config.dt)
