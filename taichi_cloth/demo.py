@@ -11,17 +11,17 @@ so a student can change one and see what it does (`--lay-distance 0` lowers stra
 go to `outputs/demo_<category>.{png,mp4}`.
 """
 import argparse
-import dataclasses
-import inspect
 import os
-import re
 import subprocess
 import sys
 import time
 
 import cv2
 import numpy as np
+import taichi as ti
 
+from .cli import add_flags, from_flags
+from .files import write_image, write_video
 from .garments import CATEGORIES, make_garment
 from .primitive import PickPlaceConfig, gripper_path
 from .render import WORKSPACE, Renderer, flat_area
@@ -34,34 +34,6 @@ NO_WINDOW = ("--gui could not open a GGUI window ({}); it needs a display and a 
              "writes a PNG strip and an MP4 instead.")
 
 
-def field_comments(cls) -> dict[str, str]:
-    """The comment after each field of a dataclass's source: `name: type = default  # comment`."""
-    pattern = re.compile(r"^\s+(\w+): [\w.]+ = [^#]+#\s*(.+)$")
-    return {m.group(1): m.group(2) for m in map(pattern.match, inspect.getsource(cls).splitlines()) if m}
-
-
-def add_config_flags(parser: argparse.ArgumentParser, cls, prefix: str = "",
-                     skip: tuple[str, ...] = ()) -> None:
-    """One flag per dataclass field but `skip`, typed and defaulted from the field, its comment as help."""
-    comments = field_comments(cls)
-    for field in dataclasses.fields(cls):
-        if field.name in skip:
-            continue
-        flag = "--" + prefix + field.name.replace("_", "-")
-        help_text = comments.get(field.name, "") + " (default: %(default)s)"
-        if field.type in (bool, "bool"):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default,
-                                help=comments.get(field.name))
-        else:
-            parser.add_argument(flag, type=type(field.default), default=field.default, help=help_text)
-
-
-def config_from_args(args: argparse.Namespace, cls, prefix: str = "", skip: tuple[str, ...] = ()):
-    """The dataclass from its flags; the `skip` fields keep their defaults."""
-    return cls(**{f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls)
-                  if f.name not in skip})
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,13 +44,13 @@ def main(argv=None) -> None:
     parser.add_argument("--resolution", type=int, default=256, help="rendered image size, pixels")
     parser.add_argument("--out", default="outputs", help="folder for the PNG strip and the MP4")
     parser.add_argument("--gui", action="store_true", help="show the simulation live in GGUI")
-    add_config_flags(parser, SimConfig)
-    add_config_flags(parser, PickPlaceConfig, skip=NOT_FLAGS)
+    add_flags(parser, SimConfig)
+    add_flags(parser, PickPlaceConfig, skip=NOT_FLAGS)
     args = parser.parse_args(argv)
 
     try:
-        config = config_from_args(args, SimConfig)
-        pick_place = config_from_args(args, PickPlaceConfig, skip=NOT_FLAGS)
+        config = from_flags(args, SimConfig)
+        pick_place = from_flags(args, PickPlaceConfig, skip=NOT_FLAGS)
     except ValueError as error:  # a flag out of range: say which, without a traceback
         parser.error(str(error))
     if args.gui:
@@ -100,9 +72,8 @@ def main(argv=None) -> None:
     frames, strip = [], []
 
     def show(label: str) -> None:
-        image = renderer.render(sim.x)["rgb"][0]
+        image = renderer.render(sim.x)["rgb"][0].copy()
         coverage = renderer.coverage(sim.x, area)[0]
-        image = np.ascontiguousarray(image[..., ::-1])  # RGB -> BGR for OpenCV
         cv2.putText(image, f"{label}  coverage {coverage:.2f}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX,
                     0.45, (255, 255, 255), 1, cv2.LINE_AA)
         frames.append(image)
@@ -142,12 +113,8 @@ def main(argv=None) -> None:
     os.makedirs(args.out, exist_ok=True)
     png = os.path.join(args.out, f"demo_{args.category}.png")
     mp4 = os.path.join(args.out, f"demo_{args.category}.mp4")
-    cv2.imwrite(png, np.concatenate(strip, axis=1))
-    writer = cv2.VideoWriter(mp4, cv2.VideoWriter_fourcc(*"mp4v"), round(1 / config.frame_dt),
-                             (args.resolution, args.resolution))
-    for image in frames:
-        writer.write(image)
-    writer.release()
+    write_image(np.concatenate(strip, axis=1), png)
+    write_video(frames, mp4, fps=round(1 / config.frame_dt))
     print(f"{args.category}: {garment.n_particles} particles, {len(frames)} frames "
           f"({len(frames) * config.frame_dt:.1f} s simulated) in {wall:.1f} s wall; "
           f"final coverage {renderer.coverage(sim.x, area)[0]:.3f}\nwrote {png} and {mp4}")
@@ -172,7 +139,6 @@ class LiveView:
     holds the cloth (needs a display, or Xvfb with a software Vulkan driver)."""
 
     def __init__(self, garment):
-        import taichi as ti
         self.window = ti.ui.Window("taichi-cloth", (800, 800), vsync=True)
         self.canvas, self.scene = self.window.get_canvas(), self.window.get_scene()
         self.canvas.set_background_color((0.12, 0.12, 0.14))

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cli import param
 from .sim import ClothSim, SimConfig
 
 
@@ -21,14 +22,14 @@ class PickPlaceConfig:
     place point once it opens (`bench/sim.py` place_* rows: default shirt a median 4.8 cm off with
     `lay_distance=0`, 1.7 cm with 0.2 m). The reference lowers straight down and opens 8 cm above
     the pile. `hold_frames` keeps the gripper still before it opens, while the pile settles."""
-    lift_height: float = 0.25      # m above the table while carrying
-    place_height: float = 0.04     # m above the table where the gripper opens, >= the cloth thickness
-    lift_speed: float = 0.5        # m/s, mean vertical speed (a slanted leg: the slower of its two parts)
-    move_speed: float = 0.3        # m/s, mean horizontal speed
-    lay_distance: float = 0.2      # m of the move over which the gripper descends (0: straight down)
-    max_settle_frames: int = 90    # frames of settling at most after the release
-    gripper: int = 0               # which gripper of the simulator does the work
-    hold_frames: int = 0           # frames the gripper stays still before it opens, while the pile settles
+    lift_height: float = param(0.25, "m above the table while carrying")
+    place_height: float = param(0.04, "m above the table where the gripper opens, >= the cloth thickness")
+    lift_speed: float = param(0.5, "m/s, mean vertical speed (a slanted leg: the slower of its two parts)")
+    move_speed: float = param(0.3, "m/s, mean horizontal speed")
+    lay_distance: float = param(0.2, "m of the move over which the gripper descends (0: straight down)")
+    max_settle_frames: int = param(90, "frames of settling at most after the release")
+    gripper: int = param(0, "which gripper of the simulator does the work")
+    hold_frames: int = param(0, "frames the gripper stays still before it opens, while the pile settles")
 
     def __post_init__(self):
         if not (0 <= self.place_height < self.lift_height):

@@ -35,6 +35,7 @@ NO_TRIANGLE = -1  # winning-triangle id of a pixel no triangle covers
 # round the two differently; cloth layers are millimetres apart, so accepting
 # heights within a micrometre of the top never picks a visibly wrong triangle.
 DEPTH_TIE_TOLERANCE = 1.0e-6  # metres
+DEPTH, WINNER, COVERAGE = 0, 1, 2  # the stages of `Renderer._rasterise`
 
 LIGHT_DIRECTION = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
 AMBIENT = 0.35  # share of the brightness that does not depend on the light
@@ -188,8 +189,8 @@ class Renderer:
         """RGB (B,H,W,3) uint8, depth (B,H,W) float32 metres above the table (0 off cloth), mask (B,H,W) uint8."""
         positions, n_cloths = self._as_positions(x)
         self._clear_image(n_cloths)
-        self._rasterise_depth(positions, n_cloths)
-        self._resolve_winner(positions, n_cloths)
+        self._rasterise(positions, n_cloths, DEPTH)
+        self._rasterise(positions, n_cloths, WINNER)
         self._shade(positions, n_cloths)
         return {
             "rgb": self._rgb.to_numpy()[:n_cloths],
@@ -201,7 +202,7 @@ class Renderer:
         """Area (B,) in m^2 the cloths cover seen from above, inside the workspace."""
         positions, n_cloths = self._as_positions(x)
         self._clear_coverage(n_cloths)
-        self._rasterise_coverage(positions, n_cloths)
+        self._rasterise(positions, n_cloths, COVERAGE)
         self._count_coverage(n_cloths)
         cell_area = self.coverage_camera.pixel_size**2
         return self._covered_cells.to_numpy()[:n_cloths].astype(np.float64) * cell_area
@@ -263,35 +264,30 @@ class Renderer:
             self._winner[b, row, col] = NO_TRIANGLE
 
     @ti.kernel
-    def _rasterise_depth(self, x: ti.template(), n_cloths: ti.i32):
-        """Keep, for every pixel, the greatest cloth height over its centre."""
+    def _rasterise(self, x: ti.template(), n_cloths: ti.i32, stage: ti.template()):
+        """Every pixel centre that a triangle covers, for one rendering stage: DEPTH keeps the
+        greatest cloth height over each pixel; WINNER then finds the triangle that reaches it (the
+        largest id on ties); COVERAGE marks the occupancy cells (on the coverage grid)."""
+        resolution = ti.static(self.coverage_resolution if stage == COVERAGE else self.resolution)
         for b, face in ti.ndrange(n_cloths, self.n_faces):
-            p0, p1, p2, heights = self._triangle_on_grid(x, b, face, self.resolution)
+            p0, p1, p2, heights = self._triangle_on_grid(x, b, face, resolution)
             area = _edge(p0, p1, p2)
             if area != 0.0:  # a triangle seen edge-on covers no pixel centre
                 inverse_area = 1.0 / area
-                first, last = _pixel_box(p0, p1, p2, self.resolution)
+                first, last = _pixel_box(p0, p1, p2, resolution)
                 for row in range(first.y, last.y + 1):
                     for col in range(first.x, last.x + 1):
                         weights = _barycentric(p0, p1, p2, inverse_area, ti.math.vec2(col, row))
-                        if weights.min() >= 0.0:
-                            ti.atomic_max(self._depth_buffer[b, row, col], weights.dot(heights))
-
-    @ti.kernel
-    def _resolve_winner(self, x: ti.template(), n_cloths: ti.i32):
-        """Find, for every pixel, the triangle that reaches the stored height (the largest id on ties)."""
-        for b, face in ti.ndrange(n_cloths, self.n_faces):
-            p0, p1, p2, heights = self._triangle_on_grid(x, b, face, self.resolution)
-            area = _edge(p0, p1, p2)
-            if area != 0.0:  # a triangle seen edge-on covers no pixel centre
-                inverse_area = 1.0 / area
-                first, last = _pixel_box(p0, p1, p2, self.resolution)
-                for row in range(first.y, last.y + 1):
-                    for col in range(first.x, last.x + 1):
-                        weights = _barycentric(p0, p1, p2, inverse_area, ti.math.vec2(col, row))
-                        top = self._depth_buffer[b, row, col]
-                        if weights.min() >= 0.0 and weights.dot(heights) >= top - DEPTH_TIE_TOLERANCE:
-                            ti.atomic_max(self._winner[b, row, col], face)
+                        if ti.static(stage == DEPTH):
+                            if weights.min() >= 0.0:
+                                ti.atomic_max(self._depth_buffer[b, row, col], weights.dot(heights))
+                        elif ti.static(stage == WINNER):
+                            top = self._depth_buffer[b, row, col]
+                            if weights.min() >= 0.0 and weights.dot(heights) >= top - DEPTH_TIE_TOLERANCE:
+                                ti.atomic_max(self._winner[b, row, col], face)
+                        else:
+                            if weights.min() >= 0.0:
+                                self._occupancy[b, row, col] = ti.u8(1)
 
     @ti.kernel
     def _shade(self, x: ti.template(), n_cloths: ti.i32):
@@ -329,21 +325,6 @@ class Renderer:
             self._occupancy[b, row, col] = ti.u8(0)
         for b in range(n_cloths):
             self._covered_cells[b] = 0
-
-    @ti.kernel
-    def _rasterise_coverage(self, x: ti.template(), n_cloths: ti.i32):
-        """Mark every occupancy cell whose centre some triangle covers."""
-        for b, face in ti.ndrange(n_cloths, self.n_faces):
-            p0, p1, p2, _ = self._triangle_on_grid(x, b, face, self.coverage_resolution)
-            area = _edge(p0, p1, p2)
-            if area != 0.0:  # a triangle seen edge-on covers no pixel centre
-                inverse_area = 1.0 / area
-                first, last = _pixel_box(p0, p1, p2, self.coverage_resolution)
-                for row in range(first.y, last.y + 1):
-                    for col in range(first.x, last.x + 1):
-                        weights = _barycentric(p0, p1, p2, inverse_area, ti.math.vec2(col, row))
-                        if weights.min() >= 0.0:
-                            self._occupancy[b, row, col] = ti.u8(1)
 
     @ti.kernel
     def _count_coverage(self, n_cloths: ti.i32):

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import atomic_write
 from .garments import CATEGORIES, Garment, make_garment
 from .primitive import segment
 from .render import WORKSPACE, Renderer, flat_area
@@ -91,14 +92,11 @@ class TaskSet:
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = dict(self.meta, mesh_digest=self.garment.digest(), n_tasks=len(self),
                     position_unit=POSITION_UNIT)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez_compressed(
-                f, positions=to_units(self.positions), kind=self.kind.astype(np.int8),
-                initial_coverage=self.initial_coverage.astype(np.float32),
-                rest_positions=self.garment.rest_positions, faces=self.garment.faces,
-                layer=self.garment.layer, meta=np.array(json.dumps(meta, sort_keys=True)))
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: np.savez_compressed(
+            f, positions=to_units(self.positions), kind=self.kind.astype(np.int8),
+            initial_coverage=self.initial_coverage.astype(np.float32),
+            rest_positions=self.garment.rest_positions, faces=self.garment.faces,
+            layer=self.garment.layer, meta=np.array(json.dumps(meta, sort_keys=True))))
 
 
 def load_tasks(path: str | Path, category: str | None = None, garment: Garment | None = None) -> TaskSet:
