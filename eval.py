@@ -21,15 +21,30 @@ the first checkpoint's) the numbers do not depend on --num-envs, --categories, -
 import argparse
 import json
 import math
-import os
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
+from tqdm import tqdm
+
+from policy import figures
+from policy.agent import action_scores
+from policy.checkpoint import load_checkpoint, pick_place_changes
+from policy.episodes import NO_VALID_PICK, play_episodes
+from policy.maps import ActionMapConfig, ActionMaps
+from policy.presets import PRESETS, action_maps
+from policy.sampling import MaskedCategorical, uniform_valid
+from policy.unet import UNet, UNetConfig
+from taichi_cloth.cli import add_flags, param
+from taichi_cloth.env import ClothUnfoldVectorEnv
+from taichi_cloth.files import atomic_write, write_image, write_video
+from taichi_cloth.garments import CATEGORIES
+from taichi_cloth.primitive import PickPlaceConfig
+from taichi_cloth.sim import init_taichi
+from taichi_cloth.tasks import DEFAULT_DIR, default_task_file, generate_command, load_tasks
 
 CATEGORY_ORDER = ("shirt", "pants", "jumpsuit", "skirt", "dress")
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
@@ -49,9 +64,6 @@ class CheckpointPolicy:
     """Masked argmax over the checkpoint's value (stage 1) or logit (stage 2) maps."""
 
     def __init__(self, path: str | Path, device: str = "cpu"):
-        from policy.maps import ActionMapConfig, ActionMaps
-        from policy.unet import UNet, UNetConfig
-        from train import load_checkpoint, played_pick_place
         ckpt = load_checkpoint(path)
         if "unet" not in ckpt or "maps" not in ckpt:
             raise ValueError(f"{path} is a training resume file, not a policy: evaluate the "
@@ -67,7 +79,7 @@ class CheckpointPolicy:
             raise ValueError(f"checkpoint {path}: its weights do not fit the architecture it records "
                              f"({str(e).splitlines()[0]}); the file is damaged or edited, train it again") from e
         self.logit_scale = float(ckpt["config"].get("logit_scale", 1.0))
-        self.pick_place = played_pick_place(ckpt)  # the primitive it was trained with
+        self.pick_place = ckpt["pick_place"]  # the primitive it was trained with
         self.distribution = f"softmax({self.logit_scale:g} x score)"
         self.device = device
 
@@ -75,17 +87,14 @@ class CheckpointPolicy:
         """A new evaluation starts (nothing to reset: the policy is deterministic)."""
 
     def scores(self, views) -> torch.Tensor:
-        from train import action_scores
         with torch.no_grad():
             return action_scores(self.unet, views.images.to(self.device)).cpu()
 
     def act(self, views, tasks=None) -> torch.Tensor:
-        from policy.sampling import MaskedCategorical
         return MaskedCategorical(self.scores(views), views.flat_valid.cpu()).argmax()
 
     def probabilities(self, views) -> torch.Tensor:
         """(B, R, S, H, W): the stage 2 sampling distribution, softmax(logit_scale x score) over valid actions."""
-        from policy.sampling import MaskedCategorical
         probs = MaskedCategorical(self.logit_scale * self.scores(views), views.flat_valid.cpu()).probs
         return probs.reshape(views.valid.shape)
 
@@ -101,7 +110,6 @@ class RandomPolicy:
 
     @classmethod
     def of_preset(cls, preset: str = "cpu", seed: int = 0) -> "RandomPolicy":
-        from train import PRESETS, action_maps
         return cls(action_maps(PRESETS[preset]), PRESETS[preset]["resolution"], seed, preset)
 
     def begin(self) -> None:
@@ -115,7 +123,6 @@ class RandomPolicy:
         return self.streams[task]
 
     def act(self, views, tasks) -> torch.Tensor:
-        from policy.sampling import uniform_valid
         valid = views.flat_valid.cpu()
         return torch.cat([uniform_valid(valid[k:k + 1]).sample(self.stream(int(t))) for k, t in enumerate(tasks)])
 
@@ -141,7 +148,6 @@ def load_policy(spec: str, device: str = "cpu"):
 def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, device: str = "cpu") -> list:
     """The policies of one table, which share one action space: the preset's if given, else the
     first checkpoint's (else the cpu preset's). `random` samples that action space."""
-    from train import PRESETS
     if preset is not None and preset not in PRESETS:
         raise SystemExit(f"unknown preset {preset!r}; choose from {list(PRESETS)}")
     loaded = {s: load_policy(s, device) for s in specs if s != "random"}
@@ -169,7 +175,6 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
 def table_pick_place(policies: dict, lay_distance: float | None = None):
     """The pick-and-place settings of one table: those the first checkpoint was trained with, else
     (random alone) the code's defaults; `lay_distance` overrides that setting."""
-    from taichi_cloth.primitive import PickPlaceConfig
     first = next((p for s, p in policies.items() if s != "random"), None)
     recorded = None if first is None else first.pick_place
     try:
@@ -183,7 +188,6 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
     """category -> test task file, each checked and holding at least `episodes` tasks. `tasks` is
     a folder of <category>-test.npz files (default assets/tasks/) or one task file, whose own
     category is used."""
-    from taichi_cloth.tasks import DEFAULT_DIR, default_task_file, generate_command, load_tasks
 
     def check(path: Path, category: str | None):
         try:
@@ -225,12 +229,9 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
     ({"frame", "world", "coverage", "index", "images", "mask"}: the state before the step, the
     action, and the policy's input), then {"frame", "coverage"} of the final state. `pick_place`: the
     primitive's settings (a PickPlaceConfig; default the code's)."""
-    from policy.episodes import NO_VALID_PICK, play_episodes
-    from taichi_cloth.env import ClothUnfoldVectorEnv
-    settings = {} if pick_place is None else {k: v for k, v in asdict(pick_place).items() if k != "gripper"}
     envs = ClothUnfoldVectorEnv(min(num_envs, episodes), category=None, tasks=tasks_path,
                                 resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled",
-                                render_resolution=RENDER_SIZE, **settings)
+                                render_resolution=RENDER_SIZE, pick_place=pick_place)
     B, pictures = envs.num_envs, {} if pictures is None else pictures
     policy.begin()
     out = {k: [] for k in ("task", "initial", "final", "best", "steps", "end_reason")}
@@ -351,18 +352,10 @@ def markdown(table: dict, episodes: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_image(image: np.ndarray, path: Path) -> Path:
-    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
-        raise RuntimeError(f"OpenCV could not write {path}")
-    return path
-
-
 def save_pictures(pictures: dict, category: str, out_dir: Path, policies: dict, mp4: bool) -> list[Path]:
     """pictures: policy spec -> task -> steps (see `evaluate`); policies: spec -> policy. Writes
     one strip per task (a row per policy), one probability figure per policy and task (its first
     step) and, with `mp4`, a video per policy and task; returns the paths."""
-    from policy import figures
-    from taichi_cloth.env import write_video
     out_dir.mkdir(parents=True, exist_ok=True)
     names, written = short_names(list(pictures)), []
     for t in sorted({t for per_task in pictures.values() for t in per_task}):
@@ -389,29 +382,32 @@ def save_pictures(pictures: dict, category: str, out_dir: Path, policies: dict, 
 
 # ---------------------------------------------------------------------------------- main
 
+@dataclass
+class Args:
+    policy: str = param("clothppo", f"comma separated: checkpoint paths or {', '.join(NAMED)}")
+    categories: str | None = param(None, f"comma separated (default the five: {','.join(CATEGORY_ORDER)}, or the --tasks file's)")
+    episodes: int = param(50, "test tasks per category (the first ones)")
+    tasks: str | None = param(None, "a task file, or a folder of <category>-test.npz (default assets/tasks)")
+    num_envs: int = param(4, "environments simulated together")
+    max_steps: int = param(10, "steps per episode (the paper: 10)")
+    preset: str | None = param(None, "action space of the table and the random policy (default: the first checkpoint's)")
+    seed: int = param(0, "seed of the random policy")
+    lay_distance: float | None = param(None, "the primitive's slanted descent, m (default: what the first checkpoint was trained with)")
+    arch: str = param("cpu", "Taichi backend of the simulator: cpu, cuda or auto")
+    device: str = param("cpu", "torch device of the networks: cpu or cuda")
+    json: str | None = param(None, "write the results, per episode too, to this file")
+    markdown: str | None = param(None, "write the tables to this Markdown file")
+    visualise: str = param("", "comma separated task indices to draw (episode strips, probability maps)")
+    mp4: bool = param(False, "with --visualise: an MP4 of every drawn episode")
+    out: str = param("outputs/eval", "folder of the pictures and videos")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
-    from taichi_cloth.garments import CATEGORIES
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy", default="clothppo",
-                        help=f"comma separated: checkpoint paths or {', '.join(NAMED)} (default clothppo)")
-    parser.add_argument("--categories", default=None,
-                        help=f"comma separated (default the five: {','.join(CATEGORY_ORDER)}, or the --tasks file's)")
-    parser.add_argument("--episodes", type=int, default=50, help="test tasks per category (the first ones)")
-    parser.add_argument("--tasks", default=None, help="a task file, or a folder of <category>-test.npz (default assets/tasks)")
-    parser.add_argument("--num-envs", type=int, default=4, help="environments simulated together")
-    parser.add_argument("--max-steps", type=int, default=10, help="steps per episode (the paper: 10)")
-    parser.add_argument("--preset", default=None, help="action space of the table and the random policy (default: the first checkpoint's)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
-    parser.add_argument("--lay-distance", type=float, default=None,
-                        help="the primitive's slanted descent, m (default: what the first checkpoint was trained with)")
-    parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"], help="Taichi backend of the simulator")
-    parser.add_argument("--device", default="cpu", help="torch device of the networks: cpu or cuda")
-    parser.add_argument("--json", default=None, help="write the results, per episode too, to this file")
-    parser.add_argument("--markdown", default=None, help="write the tables to this Markdown file")
-    parser.add_argument("--visualise", default="", help="comma separated task indices to draw (episode strips, probability maps)")
-    parser.add_argument("--mp4", action="store_true", help="with --visualise: an MP4 of every drawn episode")
-    parser.add_argument("--out", default="outputs/eval", help="folder of the pictures and videos")
+    add_flags(parser, Args)
     args = parser.parse_args(argv)
+    if args.arch not in ("cpu", "cuda", "auto"):
+        raise SystemExit(f"--arch must be cpu, cuda or auto, got {args.arch!r}")
     for name in ("episodes", "num_envs", "max_steps"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
@@ -441,9 +437,6 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> dict:
-    from tqdm import tqdm
-    from taichi_cloth.sim import init_taichi
-    from train import pick_place_changes
     args = parse_args(argv)
     files = task_files(args.tasks, args.categories, args.episodes)
     init_taichi(args.arch, offline_cache=True)
@@ -475,9 +468,7 @@ def main(argv=None) -> dict:
            "wall_s": round(time.perf_counter() - started, 1), "results": table}
     for path, content in ((args.json, json.dumps(out, indent=1)), (args.markdown, text)):
         if path:  # written whole or not at all
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            Path(path + ".tmp").write_text(content)
-            os.replace(path + ".tmp", path)
+            atomic_write(path, lambda f: f.write(content), mode="w")
     return out
 
 

@@ -1,7 +1,7 @@
 """Policy network speed: forward and forward + backward time per observation, both presets.
 
-    python bench/policy.py --json
-    python bench/policy.py --json --device cuda
+    python bench/network.py --json
+    python bench/network.py --json --device cuda
 
 One observation is all R x S views of one image (cpu preset: 8 x 3 views of 64 x 64, paper preset:
 16 x 5 views of 128 x 128), through the UNet of the preset. `forward_ms_per_obs` includes building
@@ -10,20 +10,14 @@ minibatch step (scores of all views, masked log-probability of one action, backw
 """
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-# run as a script, this file's folder comes first on sys.path and its name would hide the `policy`
-# package; the repository root holds train.py
-HERE, ROOT = Path(__file__).resolve().parent, Path(__file__).resolve().parent.parent
-sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != HERE]
-
+from policy.agent import action_scores
+from policy.presets import PRESETS, action_maps
 from policy.sampling import MaskedCategorical
 from policy.unet import UNet, UNetConfig, n_parameters
-from train import PRESETS, action_maps, action_scores
 
 
 def best_of(n: int, fn) -> float:

@@ -15,6 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from taichi_cloth.env import draw_action
+from taichi_cloth.render import Camera
 
 FRAME_SIZE = 192    # pixels of a picture in an episode strip
 HEAT_DECADES = 4    # heat maps show p from max(p) (bright) down to max(p) / 10**HEAT_DECADES
@@ -98,8 +102,6 @@ def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, ch
 
     image (4, H, W): the observation (RGB-D); views: its Views; probs (R, S, H, W); chosen: the
     flat index of the action taken; world: that action in metres."""
-    from taichi_cloth.env import draw_action
-    from taichi_cloth.render import Camera
     R, S, H, W = probs.shape
     p = probs.cpu().numpy()
     r_chosen, s_chosen = (int(v) for v in maps.unravel(torch.tensor([chosen]))[:2])
@@ -143,7 +145,6 @@ def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, ch
 
 def read_scalars(run_dir: str | Path, keys: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """key -> (steps, values) from a run's TensorBoard event files (missing keys are left out)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     run_dir = Path(run_dir)
     if not run_dir.is_dir() or not list(run_dir.glob("events.out.tfevents.*")):
         raise FileNotFoundError(f"no TensorBoard event files in {run_dir}: give a run folder of train.py")

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from taichi_cloth.render import Camera
+from taichi_cloth.env import DEPTH_UNIT_UINT8, ClothUnfoldEnv
+from taichi_cloth.render import WORKSPACE, Camera
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,6 @@ class Views:
     images: torch.Tensor      # (B, R, S, C, H, W) float
     valid: torch.Tensor       # (B, R, S, H, W) bool: the pixel is a valid action
     theta: torch.Tensor       # (B, R, S, 2, 3) view -> image affine maps, normalised coordinates
-    scale: torch.Tensor       # (B, R, S) effective zoom of each view
 
     @property
     def flat_valid(self) -> torch.Tensor:
@@ -58,14 +58,14 @@ class Views:
     def select(self, keep) -> "Views":
         """The views of the observations where `keep` (B,) is true."""
         k = torch.as_tensor(keep, device=self.valid.device)
-        return Views(self.images[k], self.valid[k], self.theta[k], self.scale[k])
+        return Views(self.images[k], self.valid[k], self.theta[k])
 
 
 class ActionMaps:
     """Builds the views of observations (on any device) and decodes flat action indices."""
 
     def __init__(self, config: ActionMapConfig = ActionMapConfig(), resolution: int = 128,
-                 workspace: float = 1.44):
+                 workspace: float = WORKSPACE):
         self.config, self.resolution = config, int(resolution)
         if 2 * config.margin >= self.resolution:
             raise ValueError(f"margin {config.margin} leaves no pixel of a {resolution}-pixel image")
@@ -92,8 +92,9 @@ class ActionMaps:
         extent = torch.maximum(span(rows), span(cols)).to(torch.float64)
         return torch.clamp(1.5 * extent / H, max=1.0)
 
-    def view_matrices(self, factor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """theta (B, R, S, 2, 3) and scale (B, R, S): normalised view coords -> image coords.
+    def view_matrices(self, factor: torch.Tensor) -> torch.Tensor:
+        """theta (B, R, S, 2, 3): normalised view coords -> image coords, the view of rotation r and
+        scale s zoomed out by factor * scales[s] (the length of theta's columns).
 
         In image coordinates x grows with the column (world +x) and y with the row (world -y), so a
         world direction (cos phi, sin phi) is (cos phi, -sin phi): the view's x axis goes there.
@@ -105,7 +106,7 @@ class ActionMaps:
         theta = torch.zeros(*scale.shape, 2, 3, dtype=torch.float64, device=factor.device)
         theta[..., 0, 0], theta[..., 0, 1] = scale * c, scale * s
         theta[..., 1, 0], theta[..., 1, 1] = -scale * s, scale * c
-        return theta, scale
+        return theta
 
     def view_to_image(self, theta: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -122,19 +123,19 @@ class ActionMaps:
         """images (B, C, H, W) float, mask (B, H, W) of the cloth -> the R x S views and validity."""
         self._check(images, mask)
         mask = mask.bool()
-        theta, scale = self.view_matrices(self.adaptive_factor(mask))
+        theta = self.view_matrices(self.adaptive_factor(mask))
         B, R, S = theta.shape[:3]
         view_images, on_cloth = self._warp(images, mask, theta.reshape(B * R * S, 2, 3), R * S)
         H, W = images.shape[2:]
         return Views(view_images.reshape(B, R, S, -1, H, W), on_cloth.reshape(B, R, S, H, W) & self._inside(theta),
-                     theta, scale)
+                     theta)
 
     def views_at(self, images: torch.Tensor, mask: torch.Tensor, rotation: torch.Tensor,
                  scale_index: torch.Tensor) -> torch.Tensor:
         """Only view (rotation[b], scale_index[b]) of each observation: (B, C, H, W). The same
         matrices as `views`, for training on the executed action's view alone."""
         self._check(images, mask)
-        theta, _ = self.view_matrices(self.adaptive_factor(mask.bool()))
+        theta = self.view_matrices(self.adaptive_factor(mask.bool()))
         b = torch.arange(len(images), device=images.device)
         return self._warp(images, None, theta[b, rotation.long(), scale_index.long()], 1)[0]
 
@@ -205,29 +206,34 @@ class ActionMaps:
 
 
 def observation_tensors(obs: dict, device="cpu") -> tuple[torch.Tensor, torch.Tensor]:
-    """Gym observations (batched dict of rgb, depth, mask) -> images (B, 4, H, W) and mask (B, H, W):
-    RGB in [0, 1] and depth in metres."""
+    """Gym observations (a dict of rgb (H, W, 3), depth and mask (H, W, 1), batched or not) ->
+    images (B, 4, H, W) and mask (B, H, W): RGB in [0, 1] and depth in metres (a uint8 depth
+    image, observation_dtype="uint8", is in millimetres)."""
     rgb = torch.as_tensor(np.asarray(obs["rgb"]), device=device)
     depth = torch.as_tensor(np.asarray(obs["depth"]), device=device)
     mask = torch.as_tensor(np.asarray(obs["mask"]), device=device)
     if rgb.ndim == 3:
         rgb, depth, mask = rgb[None], depth[None], mask[None]
-    images = torch.cat([rgb.permute(0, 3, 1, 2).float() / 255.0, depth[:, None].float()], dim=1)
-    return images, mask.bool()
+    metres = DEPTH_UNIT_UINT8 if depth.dtype == torch.uint8 else 1.0
+    images = torch.cat([rgb.permute(0, 3, 1, 2).float() / 255.0, depth.permute(0, 3, 1, 2).float() * metres], dim=1)
+    return images, mask[..., 0].bool()
 
 
 def make_spatial_env(maps: ActionMapConfig = ActionMapConfig(), **kwargs) -> "SpatialActions":
     """ClothUnfoldSpatial-v0: ClothUnfold-v0 (with `kwargs`) behind the spatial action space."""
-    from taichi_cloth.env import ClothUnfoldEnv
     return SpatialActions(ClothUnfoldEnv(**kwargs), maps)
 
 
 class SpatialActions(gym.Wrapper):
     """ClothUnfold-v0 with one Discrete(R*S*H*W) action per view pixel and the valid mask in the
-    observation (`action_mask`, int8), for masked-action RL libraries. Registered as
-    ClothUnfoldSpatial-v0 on import of `policy`."""
+    observation (`action_mask`, int8), for masked-action RL libraries (sb3-contrib's MaskablePPO
+    takes `obs["action_mask"]`). Registered as ClothUnfoldSpatial-v0 on import of `taichi_cloth`;
+    `info["action_metres"]` is the pick-and-place an action index stood for."""
 
     def __init__(self, env: gym.Env, config: ActionMapConfig = ActionMapConfig()):
+        if env.unwrapped.action_scale != "metres":
+            raise ValueError("the spatial env's actions are pixel indices, decoded to metres: make the wrapped "
+                             "env with action_scale='metres' (the default)")
         super().__init__(env)
         resolution = env.observation_space["rgb"].shape[0]
         self.maps = ActionMaps(config, resolution, env.unwrapped.workspace)
@@ -245,6 +251,13 @@ class SpatialActions(gym.Wrapper):
         obs, info = self.env.reset(**kwargs)
         return self._observe(obs), info
 
+    def action_masks(self) -> np.ndarray:
+        """(A,) bool: the valid actions of the current observation (its `action_mask`), where
+        sb3-contrib's MaskablePPO looks for them."""
+        if self._views is None:
+            raise RuntimeError("call reset() before action_masks()")
+        return self._views.flat_valid[0].numpy().copy()
+
     def step(self, action):
         if self._views is None:
             raise RuntimeError("call reset() before step()")
@@ -254,7 +267,6 @@ class SpatialActions(gym.Wrapper):
         world = self.maps.decode(torch.tensor([int(action)]), self._views)[0]
         obs, reward, terminated, truncated, info = self.env.step(world.astype(np.float32))
         obs = self._observe(obs)
-        info = {**info, "world_action": world}
         if not (terminated or truncated) and not obs["action_mask"].any():
             terminated, info["end_reason"] = True, "no_valid_pick"
         return obs, reward, terminated, truncated, info

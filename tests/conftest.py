@@ -1,9 +1,29 @@
-"""Shared fixtures: Taichi is initialised once per test session, on the CPU."""
+"""Shared fixtures: Taichi initialised once per test session on the CPU, and small task files.
+
+`@pytest.mark.slow` marks the tests that start subprocesses or train end to end; a quick run skips
+them with `python -m pytest -q tests -m "not slow"`.
+"""
 import pytest
 import taichi as ti
+
+from taichi_cloth.garments import make_garment
+from taichi_cloth.tasks import generate_tasks
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: starts subprocesses or trains end to end (deselect with -m 'not slow')")
 
 
 @pytest.fixture(scope="session", autouse=True)
 def taichi_cpu():
     ti.init(arch=ti.cpu, random_seed=0, offline_cache=True, log_level=ti.WARN)
     yield
+
+
+@pytest.fixture(scope="session")
+def towel_task_file(tmp_path_factory):
+    """Four tasks of a coarse towel (5 cm spacing, 0.5 s to simulate an action): the training and
+    evaluation tests' task file."""
+    path = tmp_path_factory.mktemp("tasks") / "towel.npz"
+    generate_tasks(make_garment("towel", seed=0, spacing=0.05), n=4, seed=0, batch=2).save(path)
+    return path

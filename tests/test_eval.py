@@ -11,21 +11,21 @@ import pytest
 import torch
 
 import eval as evaluation
-import train
+from policy.checkpoint import load_checkpoint
+from policy.episodes import NO_VALID_PICK
+from policy.presets import PRESETS
 from policy.figures import FRAME_SIZE
 from policy.maps import observation_tensors
 from taichi_cloth.env import ClothUnfoldEnv
 from taichi_cloth.garments import make_garment
 from taichi_cloth.primitive import PickPlaceConfig
-from taichi_cloth.render import Camera
+from taichi_cloth.render import WORKSPACE, Camera
 from taichi_cloth.tasks import default_task_file, generate_tasks, load_tasks
 
 
 @pytest.fixture(scope="module")
-def towel(tmp_path_factory):
-    path = tmp_path_factory.mktemp("tasks") / "towel.npz"
-    generate_tasks(make_garment("towel", seed=0, spacing=0.05), n=3, seed=0, batch=2).save(path)
-    return path
+def towel(towel_task_file):
+    return towel_task_file
 
 
 def test_summary_metrics_exact():
@@ -65,7 +65,7 @@ def test_random_policy_episodes(towel):
     result = evaluation.evaluate(policy, str(towel), episodes=3, num_envs=2, max_steps=2)
     assert len(result["final"]) == 3 and 0 < result["actions"] <= 6
     np.testing.assert_array_equal(result["task"], [0, 1, 2])
-    np.testing.assert_allclose(result["initial"], load_tasks(towel).initial_coverage, rtol=1e-6)
+    np.testing.assert_allclose(result["initial"], load_tasks(towel).initial_coverage[:3], rtol=1e-6)
     assert (result["best"] >= result["final"]).all() and (result["best"] >= result["initial"]).all()
     assert set(result["end_reason"]) <= {"success", "max_steps", "out_of_view", "no_cloth_visible", "no_valid_pick"}
     assert (result["steps"] <= 2).all() and result["steps"].sum() == result["actions"]
@@ -125,21 +125,24 @@ def test_evaluation_equals_a_hand_written_single_env_loop(towel):
     """The shared episode loop over the vector env gives exactly what one env stepped by hand gives."""
     policy = evaluation.load_policy("clothppo")
     result = evaluation.evaluate(policy, str(towel), episodes=2, num_envs=2, max_steps=3)
-    assert result["end_reason"] == ["max_steps"] * 2 or result["steps"].min() < 3
     env = ClothUnfoldEnv(category=None, tasks=towel, resolution=policy.resolution, max_steps=3)
+    reasons = []
     for task in range(2):
         obs, info = env.reset(options={"task_index": task})
         coverage, done = [info["coverage"]], False
         while not done:
             views = policy.maps.views(*observation_tensors(obs))
             if not views.flat_valid.any():
+                info = {**info, "end_reason": NO_VALID_PICK}
                 break
             world = policy.maps.decode(policy.act(views), views)[0]
             obs, _, terminated, truncated, info = env.step(world)
             coverage.append(info["coverage"])
             done = terminated or truncated
+        reasons.append(info["end_reason"])
         assert result["final"][task] == coverage[-1] and result["best"][task] == max(coverage)
         assert result["steps"][task] == len(coverage) - 1
+    assert result["end_reason"] == reasons
 
 
 def test_pictures_of_episodes(towel, tmp_path):
@@ -153,7 +156,7 @@ def test_pictures_of_episodes(towel, tmp_path):
     assert len(steps) == result["steps"][1] + 1  # each step's state, then the final one
     assert steps[-1]["coverage"] == result["final"][1] and steps[0]["coverage"] == result["initial"][1]
     # the frame before a step shows that step's pick as a dot at its pixel
-    camera = Camera(evaluation.RENDER_SIZE, load_tasks(towel).meta.get("workspace", 1.44))
+    camera = Camera(evaluation.RENDER_SIZE, load_tasks(towel).meta.get("workspace", WORKSPACE))
     row, col = camera.world_to_pixel(steps[0]["world"][0], steps[0]["world"][1])
     np.testing.assert_array_equal(steps[0]["frame"][int(round(float(row))), int(round(float(col)))], (40, 220, 255))
     written = evaluation.save_pictures({"pretrained": pictures}, "towel", tmp_path, {"pretrained": policy}, mp4=True)
@@ -229,7 +232,7 @@ def test_defaults_are_the_shipped_clothppo_on_the_five_test_sets():
 
 
 def edited_checkpoint(tmp_path, name, **changes):
-    ckpt = train.load_checkpoint(evaluation.CHECKPOINTS / "clothppo.pt")
+    ckpt = load_checkpoint(evaluation.CHECKPOINTS / "clothppo.pt")
     for key, value in changes.items():
         if isinstance(value, dict):
             ckpt[key] = {**ckpt.get(key, {}), **value}
@@ -253,7 +256,7 @@ def test_bad_arguments(towel, tmp_path):
     fails(["--policy", ","], "at least one policy")
     fails(["--mp4"], "pass --visualise too")
     fails(["--device", "gpu0"], "not a torch device")
-    fails(["--tasks", str(towel), "--episodes", "5"], "holds 3 tasks, fewer than --episodes 5.*--n 5")
+    fails(["--tasks", str(towel), "--episodes", "5"], "holds 4 tasks, fewer than --episodes 5.*--n 5")
     fails(["--visualise", "60"], "among the 50 evaluated")
     fails(["--visualise", "a"], "task indices")
     fails(["--tasks", str(tmp_path / "nowhere")], "no such task file or folder")
@@ -307,11 +310,11 @@ def test_one_episode_has_no_interval():
 @pytest.mark.parametrize("name", ["pretrained", "ppo-scratch", "clothppo"])
 def test_shipped_checkpoints_load_safely_with_the_cpu_preset(name):
     policy = evaluation.load_policy(name)
-    assert policy.resolution == train.PRESETS["cpu"]["resolution"] and policy.preset == "cpu"
+    assert policy.resolution == PRESETS["cpu"]["resolution"] and policy.preset == "cpu"
     random = evaluation.RandomPolicy.of_preset("cpu")
     assert evaluation.describe_space(policy) == evaluation.describe_space(random)
-    assert policy.maps.shape[:2] == (train.PRESETS["cpu"]["rotations"], 3)
-    ckpt = train.load_checkpoint(evaluation.CHECKPOINTS / f"{name}.pt")
+    assert policy.maps.shape[:2] == (PRESETS["cpu"]["rotations"], 3)
+    ckpt = load_checkpoint(evaluation.CHECKPOINTS / f"{name}.pt")
     assert ckpt["preset"] == "cpu" and (ckpt["critic"] is None) == (name == "pretrained")
     assert ckpt["pick_place"] == asdict(PickPlaceConfig())  # trained on the primitive the code plays by default
     assert (evaluation.CHECKPOINTS / f"{name}.pt").stat().st_size < 10e6

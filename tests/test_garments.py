@@ -11,9 +11,10 @@ from taichi_cloth import garments
 from taichi_cloth.garments import (CATEGORIES, DEFAULT_LAYER_GAP, DEFAULT_SPACING, Garment,
                                    garment_outline, garment_params, load_obj, make_garment,
                                    make_square, save_obj)
+from taichi_cloth.render import WORKSPACE
 
 COARSE = 0.03                     # m, the coarse spacing the simulator tests use
-WORKSPACE, MARGIN = 1.44, 0.15    # m
+MARGIN = 0.15                     # m, garments keep this far inside the workspace
 TWO_LAYER = tuple(c for c in CATEGORIES if c != "towel")
 OPENINGS = {"shirt": 4, "pants": 3, "jumpsuit": 5, "skirt": 2, "dress": 4, "towel": 1}
 ASSETS = Path(__file__).resolve().parents[1] / "assets" / "garments"

@@ -1,9 +1,10 @@
-"""train.py: GAE, the PPO loss, stage 1 learning on a fixed batch, both stages end to end (in
-subprocesses, on a tiny towel), exact resume, safe checkpoint loading and data-parallel ranks."""
+"""train.py and the policy library: GAE, the PPO loss, reward scaling, stage 1 learning on a fixed
+batch, both stages end to end (in-process through `train.main`, and once each as the command a user
+types), exact resume, safe checkpoint loading and data-parallel ranks, on a coarse towel."""
 import json
 import subprocess
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +12,12 @@ import pytest
 import torch
 
 import train
-from taichi_cloth.primitive import PickPlaceConfig
+from policy.checkpoint import VERSION, check_architecture, header, load_checkpoint
 from policy.maps import ActionMapConfig, ActionMaps
+from policy.ppo import RunningStd, compute_gae, ppo_loss
+from policy.presets import PRESETS
 from policy.unet import UNet, UNetConfig
+from taichi_cloth.primitive import PickPlaceConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--resolution", "32", "--rotations", "2", "--scales", "1,2", "--place-pixels", "3", "--margin", "2",
@@ -29,7 +33,7 @@ def test_gae_matches_a_brute_force_sum():
     rewards, values, next_values = (torch.tensor(rng.normal(size=T), dtype=torch.float32) for _ in range(3))
     terminated = torch.tensor([0, 0, 1, 0, 0, 0, 0, 0, 0], dtype=torch.float32)
     episode_end = torch.tensor([0, 0, 1, 0, 0, 1, 0, 0, 1], dtype=torch.float32)  # step 5 truncated
-    advantages, returns = train.compute_gae(rewards, values, next_values, terminated, episode_end, gamma, lam)
+    advantages, returns = compute_gae(rewards, values, next_values, terminated, episode_end, gamma, lam)
     delta = rewards + gamma * next_values * (1 - terminated) - values
     for t in range(T):
         expected, weight = 0.0, 1.0
@@ -46,8 +50,8 @@ def test_ppo_loss_hand_computed():
     new = torch.log(torch.tensor([0.5, 0.2]))
     old = torch.log(torch.tensor([0.25, 0.4]))          # ratios 2.0 and 0.5
     adv = torch.tensor([1.0, -2.0])
-    loss = train.ppo_loss(new, old, adv, torch.tensor([1.0, 0.0]), torch.tensor([0.0, 2.0]),
-                          torch.tensor([0.3, 0.1]), clip=0.2, vf_coef=0.5, ent_coef=0.01)
+    loss = ppo_loss(new, old, adv, torch.tensor([1.0, 0.0]), torch.tensor([0.0, 2.0]),
+                    torch.tensor([0.3, 0.1]), clip=0.2, vf_coef=0.5, ent_coef=0.01)
     # sample 1: max(-1 * 2.0, -1 * 1.2) = -1.2; sample 2: max(2 * 0.5, 2 * 0.8) = 1.6
     assert float(loss["policy"]) == pytest.approx((-1.2 + 1.6) / 2)
     assert float(loss["value"]) == pytest.approx(0.5 * (1 + 4) / 2)
@@ -56,6 +60,34 @@ def test_ppo_loss_hand_computed():
     assert float(loss["clipfrac"]) == 1.0
     kl = ((2.0 - 1) - np.log(2.0) + (0.5 - 1) - np.log(0.5)) / 2
     assert float(loss["approx_kl"]) == pytest.approx(kl, rel=1e-5)
+
+
+def test_running_std_is_the_variance_of_every_return_seen():
+    """Reward scaling: after each step, var is NumPy's variance of all discounted returns so far
+    (over the acting environments; an ended episode's return starts again at 0)."""
+    rng = np.random.default_rng(3)
+    gamma, n_envs = 0.9, 3
+    scaler = RunningStd(n_envs, gamma)
+    returns, seen = np.zeros(n_envs), []
+    for t in range(40):
+        rewards = rng.normal(size=n_envs)
+        acting = rng.random(n_envs) < 0.8
+        ended = acting & (rng.random(n_envs) < 0.2)
+        scaled = scaler.scale(rewards, acting, ended)
+        returns = np.where(acting, gamma * returns + rewards, returns)
+        seen += list(returns[acting])
+        returns[ended] = 0.0
+        # NumPy over every return seen, plus the prior: 1e-4 of an observation of mean 0 and variance 1
+        x, prior = np.array(seen), 1e-4
+        mean = x.sum() / (len(x) + prior)
+        var = (((x - mean) ** 2).sum() + prior * (1.0 + mean ** 2)) / (len(x) + prior)
+        assert scaler.mean == pytest.approx(mean, rel=1e-9) and scaler.var == pytest.approx(var, rel=1e-9)
+        assert scaler.var == pytest.approx(np.var(x), rel=0.01)
+        np.testing.assert_allclose(scaled, rewards / np.sqrt(scaler.var + 1e-8))
+    restored = RunningStd(n_envs, gamma)
+    restored.load(scaler.state())
+    assert (restored.var, restored.count) == (scaler.var, scaler.count)
+    np.testing.assert_array_equal(restored.returns, scaler.returns)
 
 
 def test_pretraining_overfits_a_fixed_batch():
@@ -77,26 +109,45 @@ def test_pretraining_overfits_a_fixed_batch():
     assert float(loss) < first / 10
 
 
-@pytest.fixture(scope="module")
-def towel_tasks(tmp_path_factory):
-    from taichi_cloth.garments import make_garment
-    from taichi_cloth.tasks import generate_tasks
-    path = tmp_path_factory.mktemp("tasks") / "towel.npz"
-    generate_tasks(make_garment("towel", seed=0, spacing=0.05), n=4, seed=0, batch=2).save(path)
-    return path
+def test_args_defaults_are_the_cpu_preset():
+    """One source of defaults: Args' fields equal the cpu preset's values; None means "unset"."""
+    defaults = {f.name: f.default for f in fields(train.Args)}
+    for key, value in PRESETS["cpu"].items():
+        if key != "total_steps":
+            assert defaults[key] == value, key
+    assert defaults["lay_distance"] == PickPlaceConfig().lay_distance
+    assert all(defaults[k] is None for k in ("name", "total_steps", "threads", "learning_rate", "init"))
+    cpu = train.parse_args(["pretrain"])
+    assert (cpu.resolution, cpu.rotations, cpu.scales, cpu.learning_rate) == (64, 8, "1,2,3", 1e-3)
+    assert cpu.total_steps == 3000 and cpu.name == "pretrain-cpu-s0" and cpu.threads is None
+    paper = train.parse_args(["ppo", "--preset", "paper", "--width", "16"])
+    assert (paper.resolution, paper.rotations, paper.width, paper.learning_rate) == (128, 16, 16, 1e-4)
+    assert paper.total_steps == 10_000 and paper.name == "ppo-paper-s0" and paper.logit_scale == 1.0
+    assert train.parse_args(["ppo", "--init", "none"]).init is None  # the command line's "from scratch"
+    assert train.parse_args(["pretrain", "--lay-distance", "0"]).lay_distance == 0.0
+    assert train.parse_args(["ppo", "--no-reward-scaling"]).reward_scaling is False
+    with pytest.raises(SystemExit):
+        train.parse_args(["pretrain", "--preset", "laptop"])
+
+
+# ---------------------------------------------------------------------------------- end to end
+
+def train_in_process(*args, runs, tasks) -> dict:
+    """train.main with the tiny settings, in this process (torch's thread count restored after)."""
+    threads = torch.get_num_threads()
+    try:
+        return train.main([*args, *TINY, "--tasks", str(tasks), "--runs-dir", str(runs)])
+    finally:
+        torch.set_num_threads(threads)
 
 
 def train_process(*args, runs, tasks, torchrun=False, timeout=300) -> subprocess.CompletedProcess:
+    """The command a user types: python train.py ... (or torchrun with two ranks)."""
     launcher = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2"] if torchrun else [sys.executable]
     cmd = launcher + [str(ROOT / "train.py"), *args, *TINY, "--tasks", str(tasks), "--runs-dir", str(runs)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
     return done
-
-
-def run_train(*args, **kwargs) -> dict:
-    """Train with the tiny settings; the run's closing JSON line."""
-    return json.loads(train_process(*args, **kwargs).stdout.strip().splitlines()[-1])
 
 
 def scalar_tags(run_dir: Path) -> set:
@@ -106,47 +157,77 @@ def scalar_tags(run_dir: Path) -> set:
     return set(events.Tags()["scalars"]) | set(events.Tags()["images"])
 
 
-def test_both_stages_run_end_to_end(tmp_path, towel_tasks):
-    out = run_train("pretrain", "--name", "pre", "--total-steps", "8", runs=tmp_path, tasks=towel_tasks)
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory, towel_task_file):
+    """A tiny stage 1 run, in-process: (runs folder, its summary)."""
+    runs = tmp_path_factory.mktemp("runs")
+    return runs, train_in_process("pretrain", "--name", "pre", "--total-steps", "8", runs=runs, tasks=towel_task_file)
+
+
+@pytest.mark.slow
+def test_both_stages_run_as_commands(tmp_path, towel_task_file):
+    """python train.py pretrain, then python train.py ppo --init: the checkpoints, the TensorBoard keys."""
+    out = json.loads(train_process("pretrain", "--name", "pre", "--total-steps", "8", runs=tmp_path,
+                                   tasks=towel_task_file).stdout.strip().splitlines()[-1])
     assert out["steps"] >= 8 and out["rounds"] >= 2
-    ckpt = train.load_checkpoint(tmp_path / "pre" / "checkpoint.pt")
+    ckpt = load_checkpoint(tmp_path / "pre" / "checkpoint.pt")
     assert ckpt["stage"] == "pretrain" and ckpt["config"]["width"] == 4 and ckpt["step"] == out["steps"]
-    assert ckpt["pick_place"] == asdict(PickPlaceConfig())  # the primitive it was trained with
-    assert train.Args().lay_distance == PickPlaceConfig().lay_distance
-    tags = scalar_tags(tmp_path / "pre")
+    assert ckpt["version"] == VERSION and ckpt["pick_place"] == asdict(PickPlaceConfig())
     assert {"charts/coverage_final", "charts/coverage_delta", "charts/percent_positive", "charts/SPS",
-            "charts/episodic_return", "losses/value_loss", "observation/action"} <= tags
-    run_train("ppo", "--name", "ft", "--init", str(tmp_path / "pre" / "checkpoint.pt"), "--total-steps", "8",
-              runs=tmp_path, tasks=towel_tasks)
-    ft = train.load_checkpoint(tmp_path / "ft" / "checkpoint.pt")
+            "charts/episodic_return", "losses/value_loss", "observation/action"} <= scalar_tags(tmp_path / "pre")
+    train_process("ppo", "--name", "ft", "--init", str(tmp_path / "pre" / "checkpoint.pt"), "--total-steps", "8",
+                  runs=tmp_path, tasks=towel_task_file)
+    ft = load_checkpoint(tmp_path / "ft" / "checkpoint.pt")
     assert ft["critic"] is not None and ft["stage"] == "ppo"
     assert not torch.equal(ft["actor"]["head.weight"], ckpt["actor"]["head.weight"])  # it learned
     assert {"losses/policy_loss", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance",
             "losses/entropy", "observation/action_probability"} <= scalar_tags(tmp_path / "ft")
+
+
+def test_stage_2_starts_from_stage_1_or_from_scratch(pretrained, towel_task_file, capsys):
+    runs, out = pretrained
+    pre = runs / "pre" / "checkpoint.pt"
+    ckpt = load_checkpoint(pre)
+    assert ckpt["stage"] == "pretrain" and ckpt["step"] == out["steps"] >= 8 and ckpt["critic"] is None
+    ft = train_in_process("ppo", "--name", "ft", "--init", str(pre), "--total-steps", "4", runs=runs,
+                          tasks=towel_task_file)
+    tuned = load_checkpoint(ft["checkpoint"])
+    assert tuned["config"]["init"] == str(pre) and tuned["critic"] is not None
+    assert not torch.equal(tuned["actor"]["head.weight"], ckpt["actor"]["head.weight"])  # it learned
     # fine-tuning a checkpoint on another primitive than it was trained with is allowed, with a note
-    other = train_process("ppo", "--name", "ft-straight", "--init", str(tmp_path / "pre" / "checkpoint.pt"),
-                          "--lay-distance", "0", "--total-steps", "2", runs=tmp_path, tasks=towel_tasks)
-    assert "other pick-and-place settings (lay_distance 0.2 -> 0.0)" in other.stderr
-    run_train("ppo", "--name", "scratch", "--init", "none", "--total-steps", "4", runs=tmp_path, tasks=towel_tasks)
-    before = (tmp_path / "pre" / "checkpoint.pt").read_bytes()
-    again = subprocess.run([sys.executable, str(ROOT / "train.py"), "pretrain", "--name", "pre", *TINY,
-                            "--tasks", str(towel_tasks), "--runs-dir", str(tmp_path)],
-                           capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert again.returncode != 0 and "already holds a checkpoint" in again.stderr
-    assert (tmp_path / "pre" / "checkpoint.pt").read_bytes() == before  # never overwritten
+    capsys.readouterr()
+    train_in_process("ppo", "--name", "ft-straight", "--init", str(pre), "--lay-distance", "0",
+                     "--total-steps", "2", runs=runs, tasks=towel_task_file)
+    assert "other pick-and-place settings (lay_distance 0.2 -> 0.0)" in capsys.readouterr().err
+    scratch = load_checkpoint(train_in_process("ppo", "--name", "scratch", "--total-steps", "2", runs=runs,
+                                               tasks=towel_task_file)["checkpoint"])
+    assert scratch["config"]["init"] is None
+
+
+def test_bad_runs_are_refused_and_overwrite_nothing(pretrained, towel_task_file):
+    runs, _ = pretrained
+    pre = runs / "pre" / "checkpoint.pt"
+    before = pre.read_bytes()
+    with pytest.raises(SystemExit, match="already holds a checkpoint"):
+        train_in_process("pretrain", "--name", "pre", runs=runs, tasks=towel_task_file)
+    assert pre.read_bytes() == before  # never overwritten
+    with pytest.raises(SystemExit, match="nothing to resume"):
+        train_in_process("pretrain", "--name", "never-ran", "--resume", runs=runs, tasks=towel_task_file)
     # a checkpoint of another architecture is refused with the fix in the message
-    with pytest.raises(subprocess.CalledProcessError):
-        subprocess.run([sys.executable, str(ROOT / "train.py"), "ppo", "--init", str(tmp_path / "pre" / "checkpoint.pt"),
-                        *TINY[:-2], "--width", "8", "--tasks", str(towel_tasks), "--runs-dir", str(tmp_path),
-                        "--name", "bad"], check=True, capture_output=True, cwd=ROOT, timeout=300)
+    with pytest.raises(ValueError, match=r"does not fit this run \(width: checkpoint 4, run 8\); use --preset cpu"):
+        train.main(["ppo", "--init", str(pre), *TINY[:-2], "--width", "8", "--tasks", str(towel_task_file),
+                    "--runs-dir", str(runs), "--name", "bad"])
+    with pytest.raises(FileNotFoundError, match="python train.py pretrain"):
+        train_in_process("ppo", "--init", str(runs / "missing.pt"), "--name", "bad2", runs=runs, tasks=towel_task_file)
 
 
-def test_resume_matches_an_uninterrupted_run(tmp_path, towel_tasks):
-    run_train("pretrain", "--name", "whole", "--total-steps", "8", runs=tmp_path, tasks=towel_tasks)
-    run_train("pretrain", "--name", "split", "--total-steps", "4", runs=tmp_path, tasks=towel_tasks)
-    run_train("pretrain", "--name", "split", "--total-steps", "8", "--resume", runs=tmp_path, tasks=towel_tasks)
-    whole = train.load_checkpoint(tmp_path / "whole" / "checkpoint.pt")
-    split = train.load_checkpoint(tmp_path / "split" / "checkpoint.pt")
+def test_resume_matches_an_uninterrupted_run(tmp_path, towel_task_file):
+    kwargs = {"runs": tmp_path, "tasks": towel_task_file}
+    train_in_process("pretrain", "--name", "whole", "--total-steps", "8", **kwargs)
+    train_in_process("pretrain", "--name", "split", "--total-steps", "4", **kwargs)
+    train_in_process("pretrain", "--name", "split", "--total-steps", "8", "--resume", **kwargs)
+    whole = load_checkpoint(tmp_path / "whole" / "checkpoint.pt")
+    split = load_checkpoint(tmp_path / "split" / "checkpoint.pt")
     assert whole["step"] == split["step"] and whole["rounds"] == split["rounds"]
     for key, value in whole["actor"].items():
         assert torch.equal(value, split["actor"][key]), key
@@ -156,15 +237,17 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, towel_tasks):
     state["pick_place"]["lay_distance"] = 0.0
     torch.save(state, resume)
     before = resume.read_bytes()
-    again = subprocess.run([sys.executable, str(ROOT / "train.py"), "pretrain", "--name", "split", "--total-steps",
-                            "12", "--resume", *TINY, "--tasks", str(towel_tasks), "--runs-dir", str(tmp_path)],
-                           capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert again.returncode != 0 and "lay_distance 0.0 -> 0.2" in again.stderr
+    again = ("pretrain", "--name", "split", "--total-steps", "12", "--resume")
+    with pytest.raises(ValueError, match="lay_distance 0.0 -> 0.2"):
+        train_in_process(*again, **kwargs)
     assert resume.read_bytes() == before
-    del state["pick_place"]  # a file from before the record was played lowering straight down
-    torch.save(state, resume)
-    again = subprocess.run(again.args, capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert again.returncode != 0 and "lay_distance 0.0 -> 0.2" in again.stderr
+    del state["pick_place"]
+    torch.save({**state, "version": 1}, resume)  # a version 1 file without the record: lowered straight down
+    with pytest.raises(ValueError, match="lay_distance 0.0 -> 0.2"):
+        train_in_process(*again, **kwargs)
+    torch.save(state, resume)  # version 2 always records it: a file without is damaged
+    with pytest.raises(ValueError, match=r"lacks \['pick_place'\]"):
+        train_in_process(*again, **kwargs)
 
 
 def test_checkpoints_never_run_code(tmp_path):
@@ -172,37 +255,31 @@ def test_checkpoints_never_run_code(tmp_path):
         def __reduce__(self):
             return (print, ("this would run on load",))
     path = tmp_path / "evil.pt"
-    torch.save({"format": train.CHECKPOINT_FORMAT, "version": train.CHECKPOINT_VERSION, "x": Payload()}, path)
+    torch.save({**header(), "x": Payload()}, path)
     with pytest.raises(ValueError, match="cannot be read safely"):
-        train.load_checkpoint(path)
+        load_checkpoint(path)
     (tmp_path / "junk.pt").write_bytes(b"junk")
     with pytest.raises(ValueError, match="cannot be read safely"):
-        train.load_checkpoint(tmp_path / "junk.pt")
+        load_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(FileNotFoundError, match="python train.py pretrain"):
-        train.load_checkpoint(tmp_path / "missing.pt")
-    args = train.parse_args(["ppo", "--preset", "cpu"])
-    other = {"config": {**vars(train.parse_args(["pretrain", "--preset", "paper"]))}, "preset": "paper"}
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({**header(), "version": 99}, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="version 99, this code reads versions"):
+        load_checkpoint(tmp_path / "future.pt")
+    args = asdict(train.parse_args(["ppo", "--preset", "cpu"]))
+    other = {"config": asdict(train.parse_args(["pretrain", "--preset", "paper"])), "preset": "paper"}
     with pytest.raises(ValueError, match="--preset paper"):
-        train.check_architecture(other, args, "x.pt")
+        check_architecture(other, args, "x.pt")
 
 
-def test_presets_and_arguments():
-    cpu = train.parse_args(["pretrain"])
-    assert (cpu.resolution, cpu.rotations, cpu.scales, cpu.learning_rate) == (64, 8, "1,2,3", 1e-3)
-    paper = train.parse_args(["ppo", "--preset", "paper", "--width", "16"])
-    assert (paper.resolution, paper.rotations, paper.width, paper.learning_rate) == (128, 16, 16, 1e-4)
-    assert paper.total_steps == 10_000 and paper.name == "ppo-paper-s0"
-    with pytest.raises(SystemExit):
-        train.parse_args(["pretrain", "--preset", "laptop"])
-    assert train.parse_args(["pretrain", "--lay-distance", "0"]).lay_distance == 0.0
-
-
-def test_two_ranks_train_data_parallel(tmp_path, towel_tasks):
-    out = run_train("pretrain", "--name", "ddp", "--total-steps", "4", runs=tmp_path, tasks=towel_tasks, torchrun=True)
-    assert out["steps"] >= 8  # both ranks' steps
+@pytest.mark.slow
+def test_two_ranks_train_data_parallel(tmp_path, towel_task_file):
+    done = train_process("pretrain", "--name", "ddp", "--total-steps", "4", runs=tmp_path, tasks=towel_task_file,
+                         torchrun=True)
+    assert json.loads(done.stdout.strip().splitlines()[-1])["steps"] >= 8  # both ranks' steps
     assert (tmp_path / "ddp" / "resume-rank0.pt").exists() and (tmp_path / "ddp" / "resume-rank1.pt").exists()
-    r0 = train.load_checkpoint(tmp_path / "ddp" / "resume-rank0.pt")
-    r1 = train.load_checkpoint(tmp_path / "ddp" / "resume-rank1.pt")
+    r0 = load_checkpoint(tmp_path / "ddp" / "resume-rank0.pt")
+    r1 = load_checkpoint(tmp_path / "ddp" / "resume-rank1.pt")
     assert r0["grad_updates"] == r1["grad_updates"] > 0
     for key, value in r0["actor"].items():  # averaged gradients keep the ranks' weights identical
         torch.testing.assert_close(value, r1["actor"][key])

@@ -1,0 +1,73 @@
+"""Policy checkpoints and training resume files: written atomically, read without running code.
+
+A checkpoint is a dict of tensors and plain values: the format and its version, the run's config
+(train.py's Args), the preset, the step, the actor's (and critic's) weights, the UNet and action-map
+settings, and the pick-and-place settings it was trained with. Version 2 always records the
+pick-and-place; version 1 files written before that record were played lowering straight down.
+"""
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from taichi_cloth.files import atomic_write
+from taichi_cloth.primitive import PickPlaceConfig
+
+from .presets import ARCHITECTURE
+
+FORMAT = "taichi-cloth-policy"
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
+
+
+def header() -> dict:
+    return {"format": FORMAT, "version": VERSION}
+
+
+def save_checkpoint(state: dict, path: str | Path) -> Path:
+    """torch.save through a temporary file: a crash never leaves a broken or half checkpoint."""
+    return atomic_write(path, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a checkpoint or resume file with weights_only=True (tensors and plain values, never
+    code), check its format and version, and bring a version 1 file up to version 2."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} not found; train one with: python train.py pretrain")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises UnpicklingError for objects, RuntimeError for corrupt files
+        raise ValueError(f"checkpoint {path} cannot be read safely: it is corrupt, or it holds "
+                         f"objects other than tensors and plain values ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:200]})") from e
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a taichi-cloth policy checkpoint")
+    if state.get("version") not in READABLE_VERSIONS:
+        raise ValueError(f"checkpoint {path} has version {state.get('version')}, this code reads "
+                         f"versions {list(READABLE_VERSIONS)}: use the taichi-cloth that wrote it")
+    if state["version"] == 1 and not state.get("pick_place"):
+        state["pick_place"] = asdict(PickPlaceConfig(lay_distance=0.0))  # the primitive of then
+    missing = [k for k in ("config", "preset", "actor", "pick_place") if not state.get(k)]
+    if missing:
+        raise ValueError(f"checkpoint {path} lacks {missing}: it is damaged or edited; train it again")
+    return state
+
+
+def pick_place_changes(played: dict, now: dict) -> str:
+    """'lay_distance 0.0 -> 0.2, ...' where the settings `played` differ from `now` ('' if none)."""
+    return ", ".join(f"{k} {played.get(k)} -> {v}" for k, v in now.items() if played.get(k) != v)
+
+
+def check_architecture(state: dict, config: dict, path) -> None:
+    """The checkpoint's network and action space must be those of `config` (a run's values)."""
+    mismatched = {k: (state["config"][k], config[k]) for k in ARCHITECTURE if state["config"][k] != config[k]}
+    if mismatched:
+        detail = ", ".join(f"{k}: checkpoint {a!r}, run {b!r}" for k, (a, b) in mismatched.items())
+        raise ValueError(f"checkpoint {path} was trained with preset {state['preset']!r} and does not fit "
+                         f"this run ({detail}); use --preset {state['preset']} or a matching checkpoint")
+
+
+def cpu_state(module: torch.nn.Module) -> dict:
+    """A module's weights as CPU tensors (what a checkpoint stores)."""
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
