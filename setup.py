@@ -15,5 +15,5 @@ setup(
         "gymnasium>=1.0",
         "tqdm",
     ],
-    extras_require={"test": ["pytest"]},
+    extras_require={"test": ["pytest", "stable-baselines3>=2.4", "sb3-contrib>=2.4"]},
 )

@@ -7,10 +7,15 @@
 
     envs = gym.make_vec("ClothUnfold-v0", num_envs=4, vectorization_mode="vector_entry_point")
 
-Observation: a Dict of `rgb` (H, W, 3) uint8, `depth` (H, W) float32 metres above the table and
-`mask` (H, W) uint8 (1 on cloth), from the top-down camera over the square workspace. Action: a
-Box of 4 floats, pick (x, y) and place (x, y) on the table, metres. A step grasps the top layer at
-the pick point, lifts, carries, lowers, releases and lets the cloth settle (`primitive.py`).
+Observation: a Dict of `rgb` (H, W, 3) uint8, `depth` (H, W, 1) float32 metres above the table and
+`mask` (H, W, 1) uint8 (1 on cloth), from the top-down camera over the square workspace.
+`observation_dtype="uint8"` makes every key an image in [0, 255], as Stable-Baselines3's CNN
+policies expect: depth in millimetres (clipped at 255 mm), mask 255 on cloth.
+Action: a Box of 4 floats, pick (x, y) and place (x, y) on the table, in metres
+(`action_scale="metres"`, default) or in [-1, 1] mapped linearly onto the workspace
+(`action_scale="unit"`, normalised as most RL libraries expect); `info["action_metres"]` has it in
+metres either way. A step grasps the top layer at the pick point, lifts, carries, lowers, releases
+and lets the cloth settle (`primitive.py`, settings in `pick_place=PickPlaceConfig(...)`).
 
 Reward (the paper's, from coverage c = projected area / flat area): on a step that raised the
 coverage, +20 * (c_t - c_{t-1}), or +5 instead when c_t > 0.9; otherwise -1. The variants differ
@@ -26,7 +31,6 @@ together, one cloth per core on the CPU). Each sub-environment gives exactly the
 single environment seeded the same way. It resets an ended sub-environment on the next step
 (Gymnasium's NEXT_STEP autoreset: that step's action is ignored and its reward is 0).
 """
-import math
 from pathlib import Path
 
 import cv2
@@ -37,9 +41,10 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from .files import write_video
 from .garments import CATEGORIES
 from .primitive import PickPlaceConfig, pick_and_place
-from .render import Camera, Renderer, flat_area
+from .render import WORKSPACE, Camera, Renderer, flat_area
 from .sim import ClothSim, SimConfig, init_taichi
 from .tasks import TaskSet, default_task_file, load_tasks
 
@@ -50,7 +55,9 @@ BONUS_REWARD = 5.0
 GAIN_REWARD = 20.0        # reward per unit of coverage gained
 FAIL_REWARD = -1.0        # a step that did not raise the coverage
 CAMERA_HEIGHT = 2.0       # m above the table (as in the reference); depth is clipped to it
-END_REASONS = ("success", "max_steps", "out_of_view", "no_cloth_visible")
+ACTION_SCALES = ("metres", "unit")
+OBSERVATION_DTYPES = ("float32", "uint8")
+DEPTH_UNIT_UINT8 = 0.001  # m per level of the uint8 depth image (255 levels: up to 0.255 m)
 CATEGORY_COLOURS = {"shirt": (0.85, 0.35, 0.25), "pants": (0.25, 0.45, 0.85),
                     "jumpsuit": (0.3, 0.7, 0.4), "skirt": (0.8, 0.6, 0.2),
                     "dress": (0.7, 0.35, 0.75), "towel": (0.9, 0.9, 0.85)}
@@ -81,13 +88,17 @@ class _Episodes:
 
     def __init__(self, batch: int, category: str | None, tasks, resolution: int, max_steps: int,
                  reward: str, sim_config: SimConfig | None, pick_place: PickPlaceConfig,
-                 arch: str, render_resolution: int):
+                 arch: str, render_resolution: int, action_scale: str, observation_dtype: str):
         if category is not None and category not in CATEGORIES:
             raise ValueError(f"unknown category {category!r}; choose one of {CATEGORIES}")
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
         if int(max_steps) != max_steps or max_steps < 1:
             raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        if action_scale not in ACTION_SCALES:
+            raise ValueError(f"action_scale must be one of {ACTION_SCALES}, got {action_scale!r}")
+        if observation_dtype not in OBSERVATION_DTYPES:
+            raise ValueError(f"observation_dtype must be one of {OBSERVATION_DTYPES}, got {observation_dtype!r}")
         if isinstance(tasks, TaskSet):
             if category is not None and tasks.garment.category != category:
                 raise ValueError(f"the task set holds {tasks.garment.category} tasks, but category "
@@ -103,7 +114,7 @@ class _Episodes:
         self.pick_place = pick_place
         self.sim_config = self.tasks.sim_config if sim_config is None else sim_config
         pick_place.check_fits(self.sim_config)  # at construction, not at the first step
-        self.workspace = float(self.tasks.meta.get("workspace", 1.44))
+        self.workspace = float(self.tasks.meta.get("workspace", WORKSPACE))
         self.sim = ClothSim(garment, batch, self.sim_config)
         colour = CATEGORY_COLOURS.get(garment.category, CATEGORY_COLOURS["shirt"])
         self.renderer = Renderer(garment.faces, garment.n_particles, batch, resolution,
@@ -112,14 +123,19 @@ class _Episodes:
         self.render_resolution, self._colour = render_resolution, colour
         self._frame_renderer = None  # made on the first render()
         self.flat_area = flat_area(garment.rest_positions, garment.faces, self.workspace)
+        self.action_scale, self.observation_dtype = action_scale, observation_dtype
         half = self.workspace / 2
-        self.action_bound = float(np.float32(half))  # what the float32 Box admits
-        self.single_action_space = spaces.Box(-half, half, shape=(4,), dtype=np.float32)
+        self.metres_per_unit = half if action_scale == "unit" else 1.0  # action x this = metres
+        bound = 1.0 if action_scale == "unit" else half
+        self.action_bound = float(np.float32(bound))  # what the float32 Box admits
+        self.single_action_space = spaces.Box(-bound, bound, shape=(4,), dtype=np.float32)
         R = resolution
-        self.single_observation_space = spaces.Dict({
-            "rgb": spaces.Box(0, 255, (R, R, 3), np.uint8),
-            "depth": spaces.Box(0.0, CAMERA_HEIGHT, (R, R), np.float32),
-            "mask": spaces.Box(0, 1, (R, R), np.uint8)})
+        if observation_dtype == "uint8":
+            depth, mask = spaces.Box(0, 255, (R, R, 1), np.uint8), spaces.Box(0, 255, (R, R, 1), np.uint8)
+        else:
+            depth, mask = spaces.Box(0.0, CAMERA_HEIGHT, (R, R, 1), np.float32), spaces.Box(0, 1, (R, R, 1), np.uint8)
+        self.single_observation_space = spaces.Dict({"rgb": spaces.Box(0, 255, (R, R, 3), np.uint8),
+                                                     "depth": depth, "mask": mask})
         B = batch
         self.task_index = np.full(B, -1, dtype=np.int64)
         self.steps = np.zeros(B, dtype=np.int64)
@@ -132,19 +148,23 @@ class _Episodes:
 
     # ------------------------------------------------------------------ input checks
     def check_actions(self, actions, envs: np.ndarray) -> np.ndarray:
+        """Actions (B, 4) in the action space's units -> metres; a bad row is a clear error."""
         a = np.asarray(actions, dtype=np.float64)
+        unit = "in [-1, 1]" if self.action_scale == "unit" else "in metres"
         if a.shape != (self.batch, 4):
             raise ValueError(f"action must have shape {(4,) if self.batch == 1 else (self.batch, 4)}"
-                             f" (pick x, pick y, place x, place y in metres), got {np.shape(actions)}")
+                             f" (pick x, pick y, place x, place y {unit}), got {np.shape(actions)}")
         for b in np.flatnonzero(envs):
             where = "" if self.batch == 1 else f"environment {b}: "
             if not np.isfinite(a[b]).all():
                 raise ValueError(f"{where}action {a[b].tolist()} contains NaN or inf")
             if (np.abs(a[b]) > self.action_bound).any():
+                units = (" (action_scale 'unit': +-1 are the workspace's edges)" if self.action_scale == "unit"
+                         else " m")
                 raise ValueError(f"{where}action {a[b].tolist()} leaves the workspace: pick and place "
                                  f"x and y must lie in [-{self.action_bound:.4g}, "
-                                 f"{self.action_bound:.4g}] m")
-        return a
+                                 f"{self.action_bound:.4g}]{units}")
+        return a * self.metres_per_unit
 
     def check_task_index(self, index) -> int:
         if isinstance(index, (bool, np.bool_)) or int(index) != index or not 0 <= index < len(self.tasks):
@@ -198,11 +218,16 @@ class _Episodes:
         np.minimum(self._images["depth"], CAMERA_HEIGHT, out=self._images["depth"])
         self._coverage_now = self.renderer.coverage(self.sim.x, self.flat_area)
 
-    def observation(self, b: int) -> dict:
-        return {k: v[b] for k, v in self._images.items()}
-
     def observations(self) -> dict:
-        return {k: v.copy() for k, v in self._images.items()}
+        """(B, H, W, C) images of the observation space's dtype (copies)."""
+        rgb, depth, mask = self._images["rgb"], self._images["depth"][..., None], self._images["mask"][..., None]
+        if self.observation_dtype == "uint8":
+            depth = np.round(np.minimum(depth / DEPTH_UNIT_UINT8, 255.0)).astype(np.uint8)
+            mask = mask * np.uint8(255)
+        return {"rgb": rgb.copy(), "depth": depth.copy(), "mask": mask.copy()}
+
+    def observation(self, b: int) -> dict:
+        return {k: v[b] for k, v in self.observations().items()}
 
     def info(self, b: int, result: dict | None = None) -> dict:
         stepped = result is not None
@@ -213,6 +238,7 @@ class _Episodes:
                 "improved": bool(result["improved"][b]) if stepped else False,
                 "grasped": bool(result["grasped"][b]) if stepped else False,
                 "frames": int(result["frames"][b]) if stepped else 0,
+                "action_metres": self.last_action[b].copy(),
                 "step": int(self.steps[b]), "task_index": int(self.task_index[b]),
                 "end_reason": self.end_reason[b]}
 
@@ -250,16 +276,18 @@ class _PublicViews:
     _episodes: _Episodes
 
     def _setup(self, batch: int, render_mode, category, tasks, resolution, max_steps, reward,
-               sim_config, lift_height, place_height, lift_speed, move_speed, lay_distance,
-               max_settle_frames, hold_frames, render_resolution, arch) -> None:
+               sim_config, pick_place, render_resolution, arch, action_scale, observation_dtype) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        pick_place = PickPlaceConfig(lift_height=lift_height, place_height=place_height,
-                                     lift_speed=lift_speed, move_speed=move_speed,
-                                     lay_distance=lay_distance, max_settle_frames=max_settle_frames,
-                                     hold_frames=hold_frames)
+        if pick_place is None:
+            pick_place = PickPlaceConfig()
+        elif isinstance(pick_place, dict):  # e.g. from a config file or a checkpoint's record
+            pick_place = PickPlaceConfig(**pick_place)
+        elif not isinstance(pick_place, PickPlaceConfig):
+            raise TypeError(f"pick_place must be a PickPlaceConfig (taichi_cloth.primitive) or a dict of its "
+                            f"fields, got {type(pick_place).__name__}")
         self._episodes = _Episodes(batch, category, tasks, resolution, max_steps, reward, sim_config,
-                                   pick_place, arch, render_resolution)
+                                   pick_place, arch, render_resolution, action_scale, observation_dtype)
         self.render_mode = render_mode
         self._started = False
 
@@ -272,6 +300,16 @@ class _PublicViews:
     def pick_place(self) -> PickPlaceConfig:
         """The pick-and-place settings every step runs with (training checkpoints record them)."""
         return self._episodes.pick_place
+
+    @property
+    def action_scale(self) -> str:
+        """"metres" (actions are table coordinates in m) or "unit" ([-1, 1] spans the workspace)."""
+        return self._episodes.action_scale
+
+    @property
+    def observation_dtype(self) -> str:
+        """"float32" (depth in m, mask 0/1) or "uint8" (depth in mm, mask 0/255)."""
+        return self._episodes.observation_dtype
 
     @property
     def workspace(self) -> float:
@@ -311,23 +349,24 @@ class ClothUnfoldEnv(_PublicViews, gym.Env):
         max_steps: steps before the episode is truncated.
         reward: "threshold" (default), "over" or "immediate" (see the module docstring).
         sim_config: simulator settings; default those the tasks were made with.
-        lift_height, place_height, lift_speed, move_speed, lay_distance, max_settle_frames,
-            hold_frames: the primitive's heights (m), speeds (m/s), slanted descent (m), settling
-            cap and pause before the release (frames), see PickPlaceConfig.
+        pick_place: the primitive's heights, speeds, slanted descent, settling cap and pause
+            before the release (a PickPlaceConfig or a dict of its fields; default PickPlaceConfig()).
         render_mode: None or "rgb_array" (frames of `render_resolution` pixels with the action).
         arch: Taichi backend, used only if the program has not called ti.init itself.
+        action_scale: "metres" (default: the Box is the workspace, +-workspace/2 m) or "unit"
+            (the Box is [-1, 1]^4, mapped linearly onto the workspace).
+        observation_dtype: "float32" (default: depth in metres, mask 0/1) or "uint8" (depth in
+            millimetres clipped at 255, mask 0/255: every key an image, as SB3's CNNs expect).
     """
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
 
     def __init__(self, category: str | None = "shirt", tasks=None, resolution: int = 128,
                  max_steps: int = 10, reward: str = "threshold", sim_config: SimConfig | None = None,
-                 lift_height: float = 0.25, place_height: float = 0.04, lift_speed: float = 0.5,
-                 move_speed: float = 0.3, lay_distance: float = 0.2, max_settle_frames: int = 90,
-                 hold_frames: int = 0, render_mode: str | None = None, render_resolution: int = 256,
-                 arch: str = "cpu"):
+                 pick_place: PickPlaceConfig | dict | None = None, render_mode: str | None = None,
+                 render_resolution: int = 256, arch: str = "cpu", action_scale: str = "metres",
+                 observation_dtype: str = "float32"):
         self._setup(1, render_mode, category, tasks, resolution, max_steps, reward, sim_config,
-                    lift_height, place_height, lift_speed, move_speed, lay_distance,
-                    max_settle_frames, hold_frames, render_resolution, arch)
+                    pick_place, render_resolution, arch, action_scale, observation_dtype)
         self.observation_space = self._episodes.single_observation_space
         self.action_space = self._episodes.single_action_space
 
@@ -381,10 +420,9 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
 
     def __init__(self, num_envs: int = 2, category: str | None = "shirt", tasks=None,
                  resolution: int = 128, max_steps: int = 10, reward: str = "threshold",
-                 sim_config: SimConfig | None = None, lift_height: float = 0.25,
-                 place_height: float = 0.04, lift_speed: float = 0.5, move_speed: float = 0.3,
-                 lay_distance: float = 0.2, max_settle_frames: int = 90, hold_frames: int = 0,
+                 sim_config: SimConfig | None = None, pick_place: PickPlaceConfig | dict | None = None,
                  render_mode: str | None = None, render_resolution: int = 256, arch: str = "cpu",
+                 action_scale: str = "metres", observation_dtype: str = "float32",
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -393,8 +431,7 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
             raise ValueError(f"autoreset_mode must be one of {[m.value for m in modes]}, got {autoreset_mode!r}")
         self.metadata = {**self.metadata, "autoreset_mode": AutoresetMode(autoreset_mode)}
         self._setup(int(num_envs), render_mode, category, tasks, resolution, max_steps, reward,
-                    sim_config, lift_height, place_height, lift_speed, move_speed, lay_distance,
-                    max_settle_frames, hold_frames, render_resolution, arch)
+                    sim_config, pick_place, render_resolution, arch, action_scale, observation_dtype)
         self.num_envs = int(num_envs)
         self.single_observation_space = self._episodes.single_observation_space
         self.single_action_space = self._episodes.single_action_space
@@ -500,33 +537,6 @@ class EpisodeRecorder:
         if not self.frames:
             raise ValueError("no frames captured: call capture() after reset() and after each step()")
         return write_video(self.frames, path, self.fps)
-
-
-def write_video(frames, path: str | Path, fps: float = 2.0) -> Path:
-    """Write RGB frames (each H x W x 3 uint8, all the same size) as an MP4 or GIF with OpenCV."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if len(frames) == 0:
-        raise ValueError(f"no frames to write to {path}")
-    if suffix not in (".mp4", ".gif"):
-        raise ValueError(f"unsupported video format {suffix!r}: use .mp4 or .gif")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    bgr = [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR) for f in frames]
-    if suffix == ".mp4":
-        h, w = bgr[0].shape[:2]
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV could not open an MP4 writer for {path}")
-        for f in bgr:
-            writer.write(f)
-        writer.release()
-    else:
-        animation = cv2.Animation()
-        animation.frames = bgr
-        animation.durations = [int(math.ceil(1000 / fps))] * len(bgr)
-        if not cv2.imwriteanimation(str(path), animation):
-            raise RuntimeError(f"OpenCV could not write the GIF {path}")
-    return path
 
 
 def record_episode(env, policy, path: str | Path, seed: int | None = None, options: dict | None = None,

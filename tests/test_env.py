@@ -17,7 +17,7 @@ from taichi_cloth.tasks import generate_tasks
 
 RES = 32
 INFO_KEYS = {"coverage", "initial_coverage", "delta_coverage", "coverage_gain", "improved", "grasped",
-             "frames", "step", "task_index", "end_reason"}
+             "frames", "action_metres", "step", "task_index", "end_reason"}
 
 
 @pytest.fixture(scope="module")
@@ -65,13 +65,17 @@ def test_spaces_and_info(env):
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)
     assert obs["rgb"].shape == (RES, RES, 3) and obs["depth"].dtype == np.float32
+    assert obs["depth"].shape == obs["mask"].shape == (RES, RES, 1)  # images with one channel
     assert set(np.unique(obs["mask"])) <= {0, 1} and obs["mask"].any()
     assert (obs["depth"][obs["mask"] == 0] == 0).all() and (obs["depth"] >= 0).all()
     assert INFO_KEYS <= set(info) and info["step"] == 0 and info["end_reason"] is None
+    assert np.isnan(info["action_metres"]).all()
     assert info["coverage"] == info["initial_coverage"] == pytest.approx(
         float(env.tasks.initial_coverage[info["task_index"]]), rel=1e-6)
-    obs, reward, terminated, truncated, info = env.step(pick_on_cloth(env, 0))
+    action = pick_on_cloth(env, 0)
+    obs, reward, terminated, truncated, info = env.step(action)
     assert INFO_KEYS <= set(info) and info["step"] == 1 and info["grasped"] and info["frames"] > 0
+    np.testing.assert_array_equal(info["action_metres"], action)  # metres: the action as given
     assert info["delta_coverage"] == pytest.approx(info["coverage"] - info["initial_coverage"])
     gain_reward = 5.0 if info["coverage"] > 0.9 else 20 * info["coverage_gain"]
     assert reward == pytest.approx(gain_reward if info["improved"] else -1.0)
@@ -141,13 +145,19 @@ def test_bad_construction(tasks, tmp_path):
     with pytest.raises(ValueError, match="reward must be one of"):
         ClothUnfoldEnv(category="towel", tasks=tasks, reward="sparse")
     with pytest.raises(ValueError, match="place_height 0.005 m is below the cloth thickness"):
-        ClothUnfoldEnv(category="towel", tasks=tasks, place_height=0.005)
+        ClothUnfoldEnv(category="towel", tasks=tasks, pick_place=PickPlaceConfig(place_height=0.005))
     with pytest.raises(ValueError, match="hold_frames must be an integer"):
-        ClothUnfoldEnv(category="towel", tasks=tasks, hold_frames=-1)
+        ClothUnfoldEnv(category="towel", tasks=tasks, pick_place={"hold_frames": -1})
     with pytest.raises(ValueError, match="lay_distance must be a finite length"):
-        ClothUnfoldEnv(category="towel", tasks=tasks, lay_distance=float("nan"))
-    with pytest.raises(ValueError, match="lay_distance must be a finite length"):
-        ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, lay_distance=-0.1)
+        ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, pick_place={"lay_distance": -0.1})
+    with pytest.raises(TypeError, match="pick_place must be a PickPlaceConfig"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, pick_place=0.2)
+    with pytest.raises(TypeError, match="lay_distanse"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, pick_place={"lay_distanse": 0.1})
+    with pytest.raises(ValueError, match="action_scale must be one of"):
+        ClothUnfoldEnv(category="towel", tasks=tasks, action_scale="pixels")
+    with pytest.raises(ValueError, match="observation_dtype must be one of"):
+        ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, observation_dtype="float16")
     with pytest.raises(FileNotFoundError, match="python -m taichi_cloth.tasks"):
         ClothUnfoldEnv(category="towel", tasks=tmp_path / "none.npz")
     with pytest.raises(RuntimeError, match="reset"):
@@ -248,7 +258,15 @@ def test_make_and_make_vec(tasks, tmp_path):
     envs = gym.make_vec("ClothUnfold-v0", num_envs=2, vectorization_mode="vector_entry_point",
                         category="towel", tasks=str(path), resolution=RES)
     obs, infos = envs.reset(seed=0)
-    assert obs["mask"].shape == (2, RES, RES) and envs.num_envs == 2
+    assert obs["mask"].shape == (2, RES, RES, 1) and envs.num_envs == 2
+    # both environments are registered by `import taichi_cloth` alone, in a fresh interpreter
+    import subprocess
+    import sys
+    probe = ("import gymnasium, sys, taichi_cloth; "
+             "print(all(i in gymnasium.registry for i in ('ClothUnfold-v0', 'ClothUnfoldSpatial-v0')), "
+             "'torch' in sys.modules)")
+    said = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert said.stdout.strip().splitlines()[-1].split() == ["True", "False"], said.stderr[-2000:]  # torch: on make
 
 
 def test_render_and_record(env, tmp_path):
@@ -284,10 +302,54 @@ def test_render_and_record(env, tmp_path):
         recorder.save(tmp_path / "x.avi")
 
 
-def test_env_defaults_are_the_primitives():
-    # the constructors spell the primitive's settings out as keywords: their defaults must not drift
-    for cls in (ClothUnfoldEnv, ClothUnfoldVectorEnv):
-        parameters = inspect.signature(cls.__init__).parameters
-        for name, default in asdict(PickPlaceConfig()).items():
-            if name != "gripper":
-                assert parameters[name].default == default, (cls.__name__, name)
+def test_the_env_plays_its_pick_place_config(tasks):
+    env = ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES)
+    assert env.pick_place == PickPlaceConfig()  # one source of the primitive's defaults
+    straight = ClothUnfoldVectorEnv(num_envs=2, category="towel", tasks=tasks, resolution=RES,
+                                    pick_place={"lay_distance": 0.0})
+    assert straight.pick_place == PickPlaceConfig(lay_distance=0.0)
+    assert not {f for f in asdict(PickPlaceConfig())} & set(inspect.signature(ClothUnfoldEnv).parameters)
+
+
+def test_unit_actions_map_onto_the_workspace(tasks):
+    """action_scale="unit": [-1, 1] spans the workspace; the same pick-and-place as in metres."""
+    metres = ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES)
+    unit = ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES, action_scale="unit")
+    assert unit.action_space.low.tolist() == [-1.0] * 4 and unit.action_space.high.tolist() == [1.0] * 4
+    half = metres.workspace / 2
+    metres.reset(options={"task_index": 0})
+    unit.reset(options={"task_index": 0})
+    action = pick_on_cloth(metres, 3).astype(np.float64)
+    obs_m, _, _, _, info_m = metres.step(action)
+    obs_u, _, _, _, info_u = unit.step(action / half)
+    np.testing.assert_allclose(info_u["action_metres"], action, rtol=1e-12)
+    np.testing.assert_array_equal(unit.positions(), metres.positions())
+    with pytest.raises(ValueError, match=r"\[-1, 1\].*workspace's edges"):
+        unit.step(np.array([0.0, 0.0, 1.2, 0.0]))
+    assert unit.positions() == pytest.approx(metres.positions())  # a refused action changes nothing
+
+
+def test_uint8_observations_are_images(tasks):
+    """observation_dtype="uint8": depth in millimetres, mask 0/255; the same scene as float32."""
+    plain = ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES)
+    images = ClothUnfoldEnv(category="towel", tasks=tasks, resolution=RES, observation_dtype="uint8")
+    obs_f, _ = plain.reset(options={"task_index": 2})
+    obs_u, _ = images.reset(options={"task_index": 2})
+    assert images.observation_space.contains(obs_u) and obs_u["depth"].dtype == np.uint8
+    np.testing.assert_array_equal(obs_u["rgb"], obs_f["rgb"])
+    np.testing.assert_array_equal(obs_u["mask"], 255 * obs_f["mask"])
+    np.testing.assert_allclose(obs_u["depth"] / 1000.0, np.minimum(obs_f["depth"], 0.255), atol=0.0005 + 1e-7)
+    assert obs_u["depth"][obs_f["mask"] == 1].max() > 0  # the cloth stands out of the table
+
+
+def test_stable_baselines3_check_env_is_silent(tasks):
+    """SB3's own checker, as a user runs it first: no warning with unit actions and uint8 images."""
+    env_checker = pytest.importorskip("stable_baselines3.common.env_checker",
+                                      reason="stable-baselines3 is in the test extra: pip install -e '.[test]'")
+    import warnings
+    env = ClothUnfoldEnv(category="towel", tasks=tasks, resolution=40, action_scale="unit",
+                         observation_dtype="uint8")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env_checker.check_env(env)
+    assert [str(w.message) for w in caught] == []

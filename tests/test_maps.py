@@ -101,7 +101,7 @@ def test_valid_mask_rules():
 def _repeat(views, n):
     from policy.maps import Views
     return Views(views.images.expand(n, *views.images.shape[1:]), views.valid.expand(n, *views.valid.shape[1:]),
-                 views.theta.expand(n, *views.theta.shape[1:]), views.scale.expand(n, *views.scale.shape[1:]))
+                 views.theta.expand(n, *views.theta.shape[1:]))
 
 
 def test_adaptive_factor_zooms_in_on_small_cloth():
@@ -112,7 +112,8 @@ def test_adaptive_factor_zooms_in_on_small_cloth():
     factor = maps.adaptive_factor(small)
     assert factor.tolist() == pytest.approx([1.5 * 8 / RES, 1.0])
     views = maps.views(torch.zeros(2, 4, RES, RES), small)
-    assert views.scale[0, 0].tolist() == pytest.approx([1.5 * 8 / RES, 3 * 8 / RES])
+    zoom = torch.hypot(views.theta[..., 0, 0], views.theta[..., 1, 0])  # the length of theta's first column
+    assert zoom[0, 0].tolist() == pytest.approx([1.5 * 8 / RES, 3 * 8 / RES])
 
 
 def test_bad_inputs():
@@ -128,7 +129,7 @@ def test_bad_inputs():
 def test_spatial_wrapper(tmp_path):
     from taichi_cloth.garments import make_garment
     from taichi_cloth.tasks import generate_tasks
-    import policy  # noqa: F401  (registers ClothUnfoldSpatial-v0)
+    import taichi_cloth  # noqa: F401  (registers ClothUnfoldSpatial-v0)
 
     path = tmp_path / "towel.npz"
     generate_tasks(make_garment("towel", seed=0, spacing=0.05), n=1, seed=0, batch=1).save(path)
@@ -152,11 +153,15 @@ def test_spatial_wrapper(tmp_path):
     else:
         pytest.fail("no valid pick near a particle")
     obs, reward, terminated, truncated, info = env.step(index)
-    np.testing.assert_allclose(info["world_action"], expected)
+    np.testing.assert_allclose(info["action_metres"], expected, rtol=1e-6)
     assert info["grasped"]
     with pytest.raises(ValueError, match="not a valid action|must be an integer"):
         env.step(int(np.flatnonzero(obs["action_mask"] == 0)[0]))
     assert isinstance(env.unwrapped, gym.Env) and not isinstance(env.unwrapped, SpatialActions)
+    np.testing.assert_array_equal(env.get_wrapper_attr("action_masks")(), obs["action_mask"] == 1)
+    with pytest.raises(ValueError, match="action_scale='metres'"):  # its actions are indices, not unit boxes
+        gym.make("ClothUnfoldSpatial-v0", category="towel", tasks=str(path), resolution=RES, maps=CONFIG,
+                 action_scale="unit")
 
 
 def test_single_views_match_the_full_set():
