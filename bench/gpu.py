@@ -1,4 +1,4 @@
-"""The GPU figures of issue 2 in one short run: the CUDA backend's physics next to the CPU's
+"""The GPU figures in one short run: the CUDA backend's physics next to the CPU's
 per_stage solver on the same scene, then batched pick-and-place throughput of the default shirt.
 
     python bench/gpu.py --json                                   # on a machine with CUDA
@@ -15,7 +15,7 @@ Rows:
   reports whether the positions are finite and the lowest height (the table is z = 0).
 - `throughput`: B shirts in one simulator (the arch's default solver), each a pick-and-place of
   its own (picks and places up to 5 cm apart), best of two after a warm-up that compiles:
-  `actions_per_s` = B / wall time of the batch (issue 2's target on a GPU: 100 actions/s or more
+  `actions_per_s` = B / wall time of the batch (the target on a GPU: 100 actions/s or more
   with B = 256).
 """
 import argparse

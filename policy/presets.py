@@ -1,7 +1,8 @@
 """Training presets: the action space, the network and the budgets of a run.
 
-`cpu` trains in about an hour on 2 CPU cores; `paper` is the paper's setting (128 px, 16 x 5 views,
-a UNet of ~4 M parameters) for a GPU. `train.Args` takes its defaults from the cpu preset.
+`cpu` trains on 2 CPU cores (stage 1 took 20 min and stage 2 18 min, each run alone; README's
+Results); `paper` is the paper's setting (128 px, 16 x 5 views, a UNet of ~4 M parameters) for a
+GPU. `train.Args` takes its defaults from the cpu preset.
 """
 from taichi_cloth.render import WORKSPACE
 

@@ -240,6 +240,18 @@ def make_square(side: float = 0.5, n: int = 64) -> Garment:
     return Garment("square", positions, faces, layer, side / (n - 1), {"side": float(side)}, 0)
 
 
+def make_strip(length: float = 0.2, width: float = 0.05, spacing: float = DEFAULT_SPACING) -> Garment:
+    """A single-layer strip along x, `length` by `width` metres (rounded to whole `spacing`s), at
+    z = 0 centred on the origin: the specimen of a cantilever bending test (bench/cantilever.py)."""
+    if not (length > 0 and width > 0 and spacing > 0):
+        raise ValueError(f"make_strip needs length, width, spacing > 0, got {length}, {width}, {spacing}")
+    m, n = max(2, int(round(length / spacing)) + 1), max(2, int(round(width / spacing)) + 1)
+    positions, faces = _grid_mesh((n - 1) * spacing, n, (m - 1) * spacing, m)
+    layer = np.full(len(positions), LAYER_FRONT, np.int8)
+    return Garment("strip", positions, faces, layer, spacing, {"length": (m - 1) * spacing,
+                                                              "width": (n - 1) * spacing}, 0)
+
+
 def garment_params(category: str, seed: int = 0, randomize: bool = True) -> dict[str, float]:
     """The proportions (plain floats, metres or degrees) of one garment instance."""
     category = _check_category(category)
@@ -732,16 +744,19 @@ def _stitch_layers(points: np.ndarray, triangles: np.ndarray, ring_open: np.ndar
     return np.column_stack([xy, z]), faces, layer
 
 
-def _grid_mesh(side: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """An n x n grid, `side` wide, centred, z = 0; cells split along alternating diagonals."""
-    ticks = np.linspace(-side / 2, side / 2, n)
-    gy, gx = np.meshgrid(ticks, ticks, indexing="ij")
-    positions = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(n * n)])
+def _grid_mesh(side: float, n: int, length: float | None = None, m: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n grid, `side` wide (or n across `side` in y by m along `length` in x), centred,
+    z = 0; cells split along alternating diagonals."""
+    length, m = (side, n) if length is None else (length, m)
+    gy, gx = np.meshgrid(np.linspace(-side / 2, side / 2, n), np.linspace(-length / 2, length / 2, m),
+                         indexing="ij")
+    positions = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(n * m)])
     faces = []
     for iy in range(n - 1):
-        for ix in range(n - 1):
-            a, b = iy * n + ix, iy * n + ix + 1
-            d, c = a + n, b + n
+        for ix in range(m - 1):
+            a, b = iy * m + ix, iy * m + ix + 1
+            d, c = a + m, b + m
             if (ix + iy) % 2 == 0:
                 faces += [(a, b, c), (a, c, d)]
             else:

@@ -71,23 +71,33 @@ class Grippers:
         if busy.any():
             raise ValueError(f"gripper {gripper} already holds cloth in environment "
                              f"{int(np.flatnonzero(busy)[0])}: release it before grasping again")
-        w = self.w.to_numpy()
-        offsets = self.grip_offset.to_numpy()
-        position = self.position.to_numpy()
-        taken = np.zeros(self.batch, dtype=np.int64)
+        held = np.zeros(grip.shape, dtype=bool)
+        centres = np.zeros((self.batch, 3), dtype=np.float32)
         for b in np.flatnonzero(envs):
             near = np.hypot(x[b, :, 0] - points[b, 0], x[b, :, 1] - points[b, 1]) < self.config.grasp_radius
             near &= grip[b] == NO_GRIPPER
             if not near.any():
                 continue
             top = x[b, near, 2].max()
-            held = near & (x[b, :, 2] >= top - self.config.thickness)
-            centre = np.array([points[b, 0], points[b, 1], top], dtype=np.float32)
-            grip[b, held] = gripper
-            w[b, held] = 0.0
-            offsets[b, held] = x[b, held] - centre
-            position[b, gripper] = self.next_targets[b, gripper] = centre  # it stays where it closed
-            taken[b] = held.sum()
+            held[b] = near & (x[b, :, 2] >= top - self.config.thickness)
+            centres[b] = (points[b, 0], points[b, 1], top)
+        return self.hold(gripper, held, centres, x, grip)
+
+    def hold(self, gripper: int, held: np.ndarray, centres: np.ndarray, x: np.ndarray | None = None,
+             grip: np.ndarray | None = None) -> np.ndarray:
+        """Close `gripper` on the particles `held` (B, N) bool, the gripper at `centres` (B, 3): they
+        are pinned (inverse mass 0) and carried rigidly from then on. Returns the count per cloth."""
+        x = self.x.to_numpy() if x is None else x
+        grip = self.grip.to_numpy() if grip is None else grip
+        w = self.w.to_numpy()
+        offsets = self.grip_offset.to_numpy()
+        position = self.position.to_numpy()
+        taken = held.sum(axis=1)
+        for b in np.flatnonzero(taken):
+            grip[b, held[b]] = gripper
+            w[b, held[b]] = 0.0
+            offsets[b, held[b]] = x[b, held[b]] - centres[b]
+            position[b, gripper] = self.next_targets[b, gripper] = centres[b]  # it stays where it closed
         self.grip.from_numpy(grip)
         self.w.from_numpy(w)
         self.grip_offset.from_numpy(offsets)

@@ -262,6 +262,24 @@ class ClothSim:
         """
         return self.grippers.grasp(gripper, points, self.env_mask(envs, "envs"))
 
+    def hold(self, gripper: int, particles: np.ndarray) -> np.ndarray:
+        """Close `gripper` on exactly the particles where `particles` ((N,) or (B, N) bool) is set,
+        e.g. the clamped end of a cantilever strip (`bench/cantilever.py`); the gripper sits at
+        their mean position and carries them rigidly, as after `grasp`. Returns the count per cloth."""
+        self.grippers.check(gripper)
+        held = np.asarray(particles)
+        if held.dtype != bool or held.shape not in ((self.n_particles,), (self.batch, self.n_particles)):
+            raise ValueError(f"particles must be a bool array of shape ({self.n_particles},) or "
+                             f"({self.batch}, {self.n_particles}), got {held.dtype} {held.shape}")
+        held = np.broadcast_to(held, (self.batch, self.n_particles)).copy()
+        grip = self.grippers.grip.to_numpy()
+        if ((grip != NO_GRIPPER) & held).any() or ((grip == gripper).any(axis=1) & held.any(axis=1)).any():
+            raise ValueError(f"gripper {gripper} or some of these particles are already held: release first")
+        x = self.x.to_numpy()
+        counts = np.maximum(held.sum(axis=1, keepdims=True), 1)
+        centres = ((x * held[..., None]).sum(axis=1) / counts).astype(np.float32)
+        return self.grippers.hold(gripper, held, centres, x, grip)
+
     def release(self, gripper: int, envs: np.ndarray | None = None) -> None:
         """Open `gripper`: its particles get their mass back and keep the gripper's velocity."""
         self.grippers.release(gripper, self.env_mask(envs, "envs"))

@@ -2,7 +2,7 @@
 
     python -m taichi_cloth.tasks --category shirt --split test --n 200 --seed 0 --out shirt-test.npz
     python -m taichi_cloth.tasks --category shirt --split train --n 500 --easy-fraction 0.25 \\
-        --seed 0 --out assets/tasks/shirt-train.npz
+        --seed 1 --out assets/tasks/shirt-train.npz     # the shipped training set
 
 Hard task: turn the flat garment to a random yaw, pinch one random particle, lift it 1.0-1.6 m, hang
 until still, let go, let the pile settle, then slide it to a random place (+-0.3 m). Easy task: drag
@@ -152,6 +152,7 @@ def load_tasks(path: str | Path, category: str | None = None, garment: Garment |
     positions = from_units(units)
     if arrays["kind"].shape != (T,) or arrays["initial_coverage"].shape != (T,):
         raise ValueError(f"task file {path}: kind and initial_coverage must have shape ({T},); {regenerate}")
+    check_kept(positions, float(meta.get("workspace", WORKSPACE)), f"task file {path}", regenerate)
     if category is not None and category != stored.category:
         raise ValueError(f"task file {path} holds {stored.category} tasks, but category "
                          f"{category!r} was asked for; pass the {category} task file "
@@ -161,6 +162,22 @@ def load_tasks(path: str | Path, category: str | None = None, garment: Garment |
                          f"{_describe(garment)}; make tasks for this garment with "
                          f"taichi_cloth.tasks.generate_tasks")
     return TaskSet(positions, arrays["kind"], arrays["initial_coverage"], stored, meta)
+
+
+def check_kept(positions: np.ndarray, workspace: float, where: str, fix: str) -> None:
+    """Refuse tasks (T, N, 3) that the generator could never have kept: cloth outside the view,
+    a point above MAX_HEIGHT or below the table (to within one storage unit)."""
+    half, tolerance = workspace / 2, POSITION_UNIT
+    problems = {
+        f"cloth outside the {workspace:g} m view": np.abs(positions[..., :2]).max(axis=(1, 2)) > half,
+        f"a point above {MAX_HEIGHT} m": positions[..., 2].max(axis=1) > MAX_HEIGHT + tolerance,
+        "a point below the table": positions[..., 2].min(axis=1) < -tolerance,
+    }
+    for problem, bad in problems.items():
+        if bad.any():
+            raise ValueError(f"{where}: task {int(np.flatnonzero(bad)[0])} (of {len(bad)}; {int(bad.sum())} "
+                             f"such) has {problem}, which the generator never keeps: the file was "
+                             f"edited or made by other code; {fix}")
 
 
 def _describe(g: Garment) -> str:

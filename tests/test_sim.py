@@ -596,3 +596,40 @@ def test_demo_gui_without_a_display_says_so(tmp_path, display, said):
                          cwd=tmp_path)
     assert run.returncode != 0 and said in run.stderr and "xvfb-run" in run.stderr
     assert not list(tmp_path.glob("demo_*"))  # it stopped before simulating anything
+
+
+def test_hold_clamps_exactly_the_given_particles():
+    """ClothSim.hold: the clamp of a cantilever test; those particles stay put, the rest sags."""
+    from taichi_cloth.garments import make_strip
+    strip = make_strip(0.12, 0.03, 0.015)
+    x = strip.rest_positions.astype(np.float64) + [0.0, 0.0, 0.5]
+    sim = ClothSim(strip, 1, SimConfig())
+    sim.reset(x)
+    clamped = x[:, 0] <= x[:, 0].min() + 0.031
+    assert sim.hold(0, clamped)[0] == clamped.sum()
+    sim.step(30)
+    p = sim.positions()[0]
+    np.testing.assert_allclose(p[clamped], x[clamped], atol=1e-6)
+    assert p[~clamped, 2].min() < 0.5 - 0.02  # the free end sags
+    with pytest.raises(ValueError, match="already held"):
+        sim.hold(1, clamped)
+    with pytest.raises(ValueError, match="bool array of shape"):
+        sim.hold(1, np.zeros(3, dtype=bool))
+    with pytest.raises(ValueError, match="gripper must be in"):
+        sim.hold(5, clamped)
+
+
+def test_elastica_bending_length_exact_cases():
+    """The heavy elastica behind the cantilever test: Peirce's 41.5 degrees at L = 2c, and the
+    inversion returns the c it was given."""
+    import math
+    from taichi_cloth.fabric import bending_length, elastica_chord_angles, peirce
+    ratios = np.array([0.5, 1.0, 2.0, 4.0, 8.0])
+    angles = elastica_chord_angles(ratios)
+    assert np.all(np.diff(angles) > 0)
+    assert math.degrees(angles[2]) == pytest.approx(41.5, abs=0.3)
+    assert peirce(0.1, angles[2]) == pytest.approx(0.05, rel=0.03)  # Peirce is good there
+    for ratio, angle in zip(ratios, angles):
+        assert bending_length(0.1, angle) == pytest.approx(0.1 / ratio, rel=2e-3)
+    assert bending_length(0.1, math.radians(89.9)) is None  # softer than the overhang can measure
+    assert peirce(0.1, math.radians(95.0)) is None

@@ -3,6 +3,7 @@ import json
 import subprocess
 import sys
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,8 +11,8 @@ import pytest
 from taichi_cloth.garments import make_garment
 from taichi_cloth.render import WORKSPACE, Renderer, flat_area
 from taichi_cloth.sim import SimConfig
-from taichi_cloth.tasks import (GARMENT_SEED, KIND_EASY, KIND_HARD, MAX_COVERAGE, MAX_HEIGHT, VIEW_MARGIN, TaskSet,
-                                from_units, generate_tasks, load_tasks, to_units)
+from taichi_cloth.tasks import (GARMENT_SEED, KIND_EASY, KIND_HARD, MAX_COVERAGE, MAX_HEIGHT, POSITION_UNIT, VIEW_MARGIN,
+                                TaskSet, default_task_file, from_units, generate_tasks, load_tasks, to_units)
 
 SPACING = 0.04  # a coarse towel keeps generation to a second or two
 
@@ -125,6 +126,18 @@ def test_bad_task_files_say_what_is_wrong(tmp_path, tasks):
     assert load_tasks(good, "towel", garment=tasks.garment).garment.digest() == tasks.garment.digest()
     with zipfile.ZipFile(good) as z:
         assert all(not name.endswith(".pkl") for name in z.namelist())
+    # tasks the generator could never have kept: refused, naming the task (before, an out-of-view
+    # cloth loaded silently and started at 0% coverage)
+    units = np.load(good)["positions"]
+    for name, shift, problem in (("outside", (0.9, 0.0, 0.0), "cloth outside the 1.44 m view"),
+                                 ("high", (0.0, 0.0, 0.45), "a point above 0.4 m"),
+                                 ("low", (0.0, 0.0, -0.01), "a point below the table")):
+        edited = units.copy()
+        edited[1] += np.round(np.array(shift) / POSITION_UNIT).astype(np.int16)
+        with pytest.raises(ValueError, match=f"task 1 .*has {problem}.*python -m taichi_cloth.tasks"):
+            load_tasks(_rewrite(good, tmp_path / f"{name}.npz", positions=edited))
+    for category in ("shirt", "pants", "jumpsuit", "skirt", "dress"):  # the shipped sets pass
+        assert len(load_tasks(default_task_file(category), category)) == 50
 
 
 def test_generate_rejects_bad_arguments(garment):
@@ -147,3 +160,22 @@ def test_command_line_writes_a_loadable_file_with_the_split_garment(tmp_path):
     assert make_garment("shirt", GARMENT_SEED["train"]).digest() != \
         make_garment("shirt", GARMENT_SEED["test"]).digest()
     assert isinstance(loaded, TaskSet)
+
+
+def test_ceiling_lookahead_replays_exactly(towel_task_file):
+    """bench/ceiling.py's lookahead: the chosen candidate, replayed in the env itself, reaches the
+    coverage the batched lookahead saw (batch = alone, bit for bit)."""
+    import importlib.util
+    from tqdm import tqdm
+    path = Path(__file__).resolve().parent.parent / "bench" / "ceiling.py"
+    spec = importlib.util.spec_from_file_location("ceiling", path)
+    ceiling = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ceiling)
+    with tqdm(disable=True) as progress:
+        row = ceiling.run_category("towel", str(towel_task_file), 2, 4, 2, progress)
+    assert row["mismatches"] == 0 and row["episodes"] == 2 and len(row["per_episode"]) == 2
+    assert all(1 <= e["steps"] <= 2 for e in row["per_episode"])
+    with pytest.raises(SystemExit, match="unknown categories"):
+        ceiling.main(["--category", "hat"])
+    with pytest.raises(SystemExit, match="fewer than --episodes 9"):
+        ceiling.run_category("towel", str(towel_task_file), 9, 4, 2, progress)
