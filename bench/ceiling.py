@@ -110,11 +110,12 @@ def lookahead_episode(env: ClothUnfoldEnv, sim: ClothSim, renderer: Renderer, ta
     coverages, mismatches, done = [info["coverage"]], 0, False
     half = env.workspace / 2
     while not done:
-        x = env.positions().astype(np.float64)
+        positions = env.positions()
+        x = positions.astype(np.float64)
         visible = visible_particles(x, obs["depth"][..., 0], env.camera)
         actions = candidates(x, rest, visible, outline, count)
         K = len(actions)
-        start = np.repeat(env.positions()[None], sim.batch, axis=0)
+        start = np.repeat(positions[None], sim.batch, axis=0)
         velocity = np.repeat(env.sim.velocities()[:1], sim.batch, axis=0)
         sim.set_state(start, velocity)
         picks = np.zeros((sim.batch, 2))

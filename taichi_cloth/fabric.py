@@ -10,6 +10,7 @@ flexural rigidity G over the weight per unit length w, through the heavy elastic
 accurate near theta = 41.5 degrees (L = 2c) only. Cotton shirting and knits measure about
 c = 1.5-3 cm. `bench/cantilever.py` runs the test in the simulator.
 """
+import functools
 import math
 
 import numpy as np
@@ -43,15 +44,18 @@ def elastica_chord_angles(ratios: np.ndarray, segments: int = ELASTICA_SEGMENTS)
 
 
 RATIOS = np.geomspace(0.2, 12.0, 100)  # L / c, ascending: the range a strip can measure
-_ANGLES = []                           # their chord angles, computed on first use
+
+
+@functools.lru_cache(maxsize=1)
+def ratio_angles() -> np.ndarray:
+    """The chord angles of RATIOS (computed once, on first use)."""
+    return elastica_chord_angles(RATIOS)
 
 
 def bending_length(overhang: float, chord_angle: float) -> float | None:
     """The c (m) whose elastica has this chord angle (rad) at this overhang; None where the strip
     hangs more steeply than an elastica of c = L / 12 (softer than this overhang can measure)."""
-    if not _ANGLES:
-        _ANGLES.append(elastica_chord_angles(RATIOS))
-    angles = _ANGLES[0]
+    angles = ratio_angles()
     if not angles[0] <= chord_angle <= angles[-1]:
         return None
     return overhang / float(np.interp(chord_angle, angles, RATIOS))
