@@ -4,11 +4,13 @@
     python bench/falls.py --json --spacings 0.02 --thickness 0.015 --no-free-fall
 
 `free_fall` rows: a 0.2 m strip dropped flat from 1.5 m with damping 0; its speed as it reaches the
-table over the free-fall speed sqrt(2 g h), with each speed clamp. `crossings` rows: two scenes of a
-0.2 m strip (the garments' triangular lattice, at `--spacings`), a strip folded over itself dropped
-from 1.5 m and a strip hanging from 1.0 m that falls onto itself, simulated for a while; every
-substep, how many particles passed through a triangle of the cloth (`mesh.layer_crossings`,
-should be 0), for today's defaults and for hinge bending (dihedral, isometric) with the relative clamp.
+table over the free-fall speed sqrt(2 g h), with each speed clamp and with adaptive substeps.
+`crossings` rows: two scenes of a 0.2 m strip (the garments' triangular lattice, at `--spacings`),
+a strip folded over itself dropped from 1.5 m and a strip hanging from 1.0 m that falls onto
+itself, simulated for a while; every substep (with adaptive substeps, every 1/600 s, which a fast
+moment cuts into up to ADAPTIVE substeps), how many particles passed through a triangle of the
+cloth (`mesh.layer_crossings`, should be 0), for today's defaults and for isometric or dihedral
+bending with the relative clamp or with adaptive substeps.
 """
 import argparse
 import dataclasses
@@ -23,9 +25,13 @@ from taichi_cloth.mesh import layer_crossings
 from taichi_cloth.sim import GRAVITY, ClothSim, SimConfig, init_taichi
 
 DROP = 1.5  # m
+ADAPTIVE = 8  # SimConfig.adaptive_substeps of the adaptive rows: up to 80 substeps, 14 m/s
 CONFIGS = {"defaults": SimConfig(),
            "dihedral_relative": SimConfig(bending="dihedral", speed_clamp="relative", damping=1.0),
-           "isometric_relative": SimConfig(bending="isometric", speed_clamp="relative", damping=1.0)}
+           "isometric_relative": SimConfig(bending="isometric", speed_clamp="relative", damping=1.0),
+           "isometric_adaptive": SimConfig(bending="isometric", adaptive_substeps=ADAPTIVE, damping=1.0)}
+FREE_FALL = {"global": SimConfig(damping=0.0), "relative": SimConfig(damping=0.0, speed_clamp="relative"),
+             "adaptive": SimConfig(damping=0.0, adaptive_substeps=ADAPTIVE)}
 
 
 def folded(strip, radius: float = 0.012, height: float = DROP) -> np.ndarray:
@@ -88,9 +94,10 @@ def main(argv=None) -> None:
     init_taichi("cpu", offline_cache=True)
     thickness = {} if args.thickness is None else {"thickness": args.thickness}
     rows = []
-    for clamp in ("global", "relative") if args.free_fall else ():
-        speed = impact_speed(SimConfig(damping=0.0, speed_clamp=clamp))
-        rows.append({"scene": "free_fall", "speed_clamp": clamp, "damping": 0.0, "drop_m": DROP,
+    for name, config in FREE_FALL.items() if args.free_fall else ():
+        speed = impact_speed(config)
+        rows.append({"scene": "free_fall", "physics": name, "speed_clamp": config.speed_clamp,
+                     "adaptive_substeps": config.adaptive_substeps, "damping": 0.0, "drop_m": DROP,
                      "impact_speed_m_s": round(speed, 4),
                      "over_free_fall": round(speed / math.sqrt(2 * GRAVITY * DROP), 4)})
     for spacing in (float(s) for s in args.spacings.split(",")):

@@ -16,10 +16,11 @@ edges stretched by more than 10%, the median of each pile's 99th percentile of e
 range of each pile's largest strain.
 
 With --physics, only these instead: each setting of PHYSICS (the defaults; dihedral bending, with
-the relative clamp, with 20 substeps, with 4 iterations; isometric bending, with the relative clamp)
+the relative clamp, with 20 substeps, with 4 iterations; isometric bending, with the relative clamp,
+with adaptive substeps)
 side by side, as `cost` rows (ms per frame of the shirt's drop, with self-collision on and off, and
 ns per distance constraint and per hinge swept alone),
-`pick_place` rows (the shirt scene's pick-and-places, wall time and the strain left, for four of
+`pick_place` rows (the shirt scene's pick-and-places, wall time and the strain left, for five of
 them) and `hang` rows (largest and 99th-percentile edge strain after hanging 2 s: a towel at 1.5
 cm, the shirt at 2 and 1.5 cm).
 
@@ -292,10 +293,11 @@ PHYSICS = {"defaults": SimConfig(),
            "dihedral_substeps_20": SimConfig(bending="dihedral", substeps=20),
            "dihedral_iterations_4": SimConfig(bending="dihedral", iterations=4),
            "isometric": SimConfig(bending="isometric"),
-           "isometric_relative": SimConfig(bending="isometric", speed_clamp="relative", damping=1.0)}
+           "isometric_relative": SimConfig(bending="isometric", speed_clamp="relative", damping=1.0),
+           "isometric_adaptive": SimConfig(bending="isometric", adaptive_substeps=8, damping=1.0)}
 
 
-PICK_PLACE_PHYSICS = ("defaults", "dihedral", "isometric", "isometric_relative")
+PICK_PLACE_PHYSICS = ("defaults", "dihedral", "isometric", "isometric_relative", "isometric_adaptive")
 
 
 def sweep_ns(sim: ClothSim, sweeps: int = 50) -> dict:

@@ -18,7 +18,8 @@ def check_stages(schedule, stages) -> None:
 class PerCloth:
     """One kernel per frame (the CPU's schedule). Its outermost loop runs over cloths, one per
     thread; each cloth runs the stages one after another, each a serial loop over its particles or
-    constraints (Gauss-Seidel). Each stage method takes (cloth b, dt, substep time t)."""
+    constraints (Gauss-Seidel). Each stage method takes (cloth b, dt, substep time t). With adaptive
+    substeps each cloth takes its own count (`ClothSim.frame_substeps`)."""
 
     def __init__(self, sim, stages: tuple[str, ...]):
         check_stages(self, stages)
@@ -27,19 +28,26 @@ class PerCloth:
     @ti.kernel
     def frame(self, stats: ti.types.ndarray(), targets: ti.types.ndarray()):
         sim = self.sim
-        dt = sim.config.dt
         # Taichi runs a parallel loop of a few iterations on one thread, so the loop spans
         # (cloth, particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
         for b, first in ti.ndrange(sim.batch, sim.n_particles):
             if first == 0:
                 sim.begin_frame(b, targets)
             if first == 0 and sim.active[b]:
-                for s in range(sim.config.substeps):
-                    t = (s + 1.0) / sim.config.substeps
-                    for stage in ti.static(self.stages):
-                        ti.static(getattr(self, stage))(b, dt, t)
+                if ti.static(sim.adaptive):
+                    n = sim.frame_substeps(b)
+                    self.substeps(b, n, sim.config.frame_dt / n)
+                else:
+                    self.substeps(b, sim.config.substeps, sim.config.dt)
             if first == 0:
                 sim.end_frame(b, stats)
+
+    @ti.func
+    def substeps(self, b, n, dt):
+        for s in range(n):
+            t = (s + 1.0) / n
+            for stage in ti.static(self.stages):
+                ti.static(getattr(self, stage))(b, dt, t)
 
     @ti.func
     def predict(self, b, dt, t):
@@ -91,7 +99,9 @@ class PerCloth:
 class PerStage:
     """One parallel launch per stage (a GPU's schedule): particles (or the constraints of one
     colour) of all cloths at once. Each stage method takes the substep time t (only predict
-    uses it)."""
+    uses it). With adaptive substeps the frame runs as many substeps as its slowest-stepping cloth
+    needs; a cloth steps in the first n of them (`ClothSim.stepping`), each of its own length
+    (`substep_dt`, `substep_time`)."""
 
     def __init__(self, sim, stages: tuple[str, ...]):
         check_stages(self, stages)
@@ -99,11 +109,49 @@ class PerStage:
 
     def frame(self, stats, targets):
         self.begin_frame(targets)
-        for s in range(self.sim.config.substeps):
-            t = (s + 1.0) / self.sim.config.substeps
+        substeps = self.sim.config.substeps
+        if self.sim.adaptive:
+            self.count_substeps()
+            stepping = self.sim.uploaded_active.astype(bool)
+            substeps = int(self.sim.substep_count.to_numpy()[stepping].max(initial=0))
+        for s in range(substeps):
+            t = (s + 1.0) / substeps
+            if self.sim.adaptive:
+                self.begin_substep(s)
             for stage in self.stages:
                 getattr(self, stage)(t)
         self.end_frame(stats)
+
+    @ti.kernel
+    def count_substeps(self):
+        sim = self.sim
+        for b in range(sim.batch):  # a thread per cloth (a max over its particles, no atomics)
+            if sim.active[b]:
+                sim.frame_substeps(b)
+
+    @ti.kernel
+    def begin_substep(self, s: ti.i32):
+        sim = self.sim
+        for b in range(sim.batch):
+            n = sim.substep_count[b]
+            sim.stepping[b] = sim.active[b] and s < n
+            sim.substep_dt[b] = sim.config.frame_dt / ti.max(n, 1)
+            sim.substep_time[b] = (s + 1.0) / ti.max(n, 1)
+
+    @ti.func
+    def steps(self, b):
+        """Does cloth b step in this substep?"""
+        on = self.sim.active[b] != 0
+        if ti.static(self.sim.adaptive):
+            on = self.sim.stepping[b] != 0
+        return on
+
+    @ti.func
+    def dt(self, b):
+        dt = self.sim.config.dt
+        if ti.static(self.sim.adaptive):
+            dt = self.sim.substep_dt[b]
+        return dt
 
     @ti.kernel
     def begin_frame(self, targets: ti.types.ndarray()):
@@ -123,8 +171,11 @@ class PerStage:
     def predict(self, t: ti.f32):
         sim = self.sim
         for b, i in sim.x:
-            if sim.active[b]:
-                sim.predict(b, i, sim.config.dt, t)
+            if self.steps(b):
+                time = t
+                if ti.static(sim.adaptive):
+                    time = sim.substep_time[b]
+                sim.predict(b, i, self.dt(b), time)
 
     def stretch_and_bend(self, t):
         offsets, hinge_offsets = self.sim.color_offsets, self.sim.hinge_offsets
@@ -139,25 +190,26 @@ class PerStage:
         """One colour: distance constraints [start, end), or bending hinges if `hinges`."""
         sim = self.sim
         for b, c in ti.ndrange(sim.batch, (start, end)):
-            if sim.active[b]:
+            if self.steps(b):
                 if ti.static(hinges):
-                    sim.bend_hinge(b, c, sim.config.dt, it)
+                    sim.bend_hinge(b, c, self.dt(b), it)
                 else:
-                    sim.stretch_and_bend(b, c, sim.config.dt, it)
+                    sim.stretch_and_bend(b, c, self.dt(b), it)
 
     @ti.kernel
     def tether(self, t: ti.f32):
         sim = self.sim
         for b, i in sim.x:
-            if sim.active[b]:
+            if self.steps(b):
                 sim.tether(b, i)
 
     def self_collision(self, t):
         if self.sim.config.self_collision:
-            self.sim.neighbors.refresh_all(self.sim.active)
+            stepping = self.sim.stepping if self.sim.adaptive else self.sim.active
+            self.sim.neighbors.refresh_all(stepping)
             if self.sim.config.speed_clamp == "relative":
                 self.gather_pairs(True)
-                self.sim.neighbors.refresh_all(self.sim.active)  # the limits moved particles
+                self.sim.neighbors.refresh_all(stepping)  # the limits moved particles
             self.gather_pairs(False)
 
     @ti.kernel
@@ -169,10 +221,10 @@ class PerStage:
             for b, i in sim.x:
                 sim.x_sweep[b, i] = sim.x[b, i]  # where the approach limits take their pairs
         for b, i in sim.x:
-            if sim.active[b] and sim.w[b, i] > 0.0:
+            if self.steps(b) and sim.w[b, i] > 0.0:
                 sim.pairs_jacobi(b, i, approach)
         for b, i in sim.x:
-            if sim.active[b]:
+            if self.steps(b):
                 sim.x[b, i] = sim.x[b, i] + sim.dx[b, i]
                 sim.dx[b, i] = ti.Vector([0.0, 0.0, 0.0])
 
@@ -180,12 +232,12 @@ class PerStage:
     def table_contact(self, t: ti.f32):
         sim = self.sim
         for b, i in sim.x:
-            if sim.active[b]:
+            if self.steps(b):
                 sim.table_contact(b, i)
 
     @ti.kernel
     def update_velocity(self, t: ti.f32):
         sim = self.sim
         for b, i in sim.x:
-            if sim.active[b]:
-                sim.update_velocity(b, i, sim.config.dt)
+            if self.steps(b):
+                sim.update_velocity(b, i, self.dt(b))

@@ -68,6 +68,9 @@ class SimConfig:
     """Physical and numerical parameters; every field is a demo flag (`--help`)."""
     frame_dt: float = param(1.0 / 60.0, "s, one frame; `step()` advances whole frames")
     substeps: int = param(10, "substeps per frame (small steps beat many iterations)")
+    adaptive_substeps: int = param(1, "a frame takes up to this many times `substeps` where its fastest particle "
+                                      "or gripper would move more than max_travel thickness in one, so the "
+                                      "global clamp does not slow a fall (1: always `substeps`)")
     iterations: int = param(1, "constraint sweeps per substep")
     stretch_compliance: float = param(0.0, "m/N, XPBD alpha of mesh edges (0 = inextensible)")
     bending: str = param("distance", "bending model: 'distance' (a distance constraint across each interior "
@@ -108,7 +111,7 @@ class SimConfig:
                     "blowup_speed", "rest_speed", "rest_fraction", "bending_length")
         non_negative = ("stretch_compliance", "bend_compliance", "damping", "self_friction",
                         "static_friction", "kinetic_friction")
-        at_least_one = ("substeps", "iterations", "max_neighbors", "max_grippers")
+        at_least_one = ("substeps", "adaptive_substeps", "iterations", "max_neighbors", "max_grippers")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -134,8 +137,13 @@ class SimConfig:
 
     @property
     def speed_limit(self) -> float:
-        """m/s, the clamp on a particle's speed ('global') or on how fast two close ones approach."""
+        """m/s, the clamp on a particle's speed ('global') or on how fast two close ones approach, at
+        `substeps` per frame (with adaptive substeps, a frame that takes n allows n / substeps times it)."""
         return self.max_travel * self.thickness / self.dt
+
+    @property
+    def max_substeps(self) -> int:
+        return self.substeps * self.adaptive_substeps
 
     @property
     def neighbor_radius(self) -> float:
@@ -191,6 +199,14 @@ class ClothSim:
         self.x_sweep = ti.Vector.field(3, ti.f32, shape=(B, N))  # per_cloth: positions where the
                                                                  # self-collision sweep started
         self.dx = ti.Vector.field(3, ti.f32, shape=(B, N))       # per_stage: gathered corrections
+        # adaptive substeps (`adaptive_substeps` > 1; else unused): per cloth, the substep count of
+        # the last frame it stepped; per_stage also keeps the substep's length, its time in the
+        # frame and whether the cloth steps in it
+        self.adaptive = config.adaptive_substeps > 1
+        self.substep_count = ti.field(ti.i32, shape=B)
+        self.substep_dt = ti.field(ti.f32, shape=B)
+        self.substep_time = ti.field(ti.f32, shape=B)
+        self.stepping = ti.field(ti.i32, shape=B)
         self.inv_mass0 = (1.0 / particle_masses(garment, config.density)).astype(np.float32)
         self.w0 = ti.field(ti.f32, shape=N)                      # inverse mass when free
         self.w0.from_numpy(self.inv_mass0)
@@ -405,6 +421,27 @@ class ClothSim:
             self.x_frame[b, i] = self.x[b, i]
 
     @ti.func
+    def frame_substeps(self, b):
+        """Adaptive substeps: how many cloth b takes this frame, n = ceil(travel / (max_travel h))
+        within [substeps, max_substeps], travel the most a particle may move in the frame: its speed
+        plus what gravity adds, times frame_dt, or for a held particle its gripper's move (targets
+        taken). A frame that needs more than max_substeps is slowed by the clamp."""
+        fastest2 = 0.0
+        moved2 = 0.0
+        for i in range(self.n_particles):
+            g = self.grippers.grip[b, i]
+            if g == NO_GRIPPER:
+                fastest2 = ti.max(fastest2, self.v[b, i].norm_sqr())
+            else:
+                moved2 = ti.max(moved2, (self.grippers.carried(b, i, g, 1.0) - self.x[b, i]).norm_sqr())
+        frame = self.config.frame_dt
+        travel = ti.max((ti.sqrt(fastest2) + GRAVITY * frame) * frame, ti.sqrt(moved2))
+        n = ti.cast(ti.ceil(travel / (self.config.max_travel * self.config.thickness)), ti.i32)
+        n = ti.min(ti.max(n, self.config.substeps), self.config.max_substeps)
+        self.substep_count[b] = n
+        return n
+
+    @ti.func
     def end_frame(self, b, stats: ti.template()):
         """Grippers reach their targets; cloth b's NaN/blow-up flag and moving particles, measured
         over the whole frame (|x_end - x_start| / frame_dt): a particle resting on another layer
@@ -426,8 +463,9 @@ class ClothSim:
     # ------------------------------------------------------------ the stages
     @ti.func
     def predict(self, b, i, dt, t):
-        """v <- (v + g dt) * (1 - damping dt), |v| <= speed_limit;  x_prev <- x;  x <- x + v dt.
-        A grasped particle instead moves rigidly with its gripper, to where it is at substep time t."""
+        """v <- (v + g dt) * (1 - damping dt), |v| <= max_travel h / dt ('global');  x_prev <- x;
+        x <- x + v dt. A grasped particle instead moves rigidly with its gripper, to where it is at
+        substep time t."""
         self.x_prev[b, i] = self.x[b, i]
         g = self.grippers.grip[b, i]
         if g == NO_GRIPPER:
@@ -435,9 +473,12 @@ class ClothSim:
             v.z -= GRAVITY * dt
             v *= ti.max(0.0, 1.0 - self.config.damping * dt)
             if ti.static(self.config.speed_clamp == "global"):
+                limit = self.config.speed_limit  # a constant at fixed substeps
+                if ti.static(self.adaptive):
+                    limit = self.config.max_travel * self.config.thickness / dt
                 speed = v.norm()
-                if speed > self.config.speed_limit:
-                    v *= self.config.speed_limit / speed
+                if speed > limit:
+                    v *= limit / speed
             self.v[b, i] = v
             self.x[b, i] = self.x[b, i] + v * dt
         else:

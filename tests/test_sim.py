@@ -21,6 +21,7 @@ COARSE = 0.03   # m particle spacing for tests
 CFG = SimConfig()
 NEW_PHYSICS = SimConfig(bending="dihedral", bending_length=0.02, speed_clamp="relative", damping=1.0)
 ISOMETRIC = dataclasses.replace(NEW_PHYSICS, bending="isometric")
+ADAPTIVE = dataclasses.replace(ISOMETRIC, speed_clamp="global", adaptive_substeps=8)
 
 
 @pytest.fixture(scope="module")
@@ -333,8 +334,10 @@ def test_pick_on_empty_table_changes_nothing(towel, towel_sim):
     np.testing.assert_array_equal(sim.positions(), before)
 
 
-def test_deterministic_and_batch_independent(towel):
-    config = SimConfig()
+@pytest.mark.parametrize("config", [CFG, ADAPTIVE], ids=["defaults", "isometric_adaptive"])
+def test_deterministic_and_batch_independent(towel, config):
+    """Cloth b of a batch equals cloth b alone, bit for bit, and a rerun the first run; with
+    adaptive substeps each cloth takes its own substep count."""
     batch = ClothSim(towel, batch=2, config=config)
     alone = ClothSim(towel, batch=1, config=config)
     starts = np.stack([lifted(towel, 0.2), lifted(towel, 0.1)])
@@ -351,10 +354,15 @@ def test_deterministic_and_batch_independent(towel):
     batch.reset(starts)
     pick_and_place(batch, picks, places)
     np.testing.assert_array_equal(batch.positions(), first)
+    if config.adaptive_substeps > 1:  # a cloth falling at 2.5 m/s beside one at rest
+        batch.reset(np.stack([lifted(towel, 0.5), lifted(towel, 0.1)]))
+        batch.step(18)
+        counts = batch.substep_count.to_numpy()
+        assert counts[0] > config.substeps == counts[1], counts
 
 
-@pytest.mark.parametrize("config", [CFG, NEW_PHYSICS, ISOMETRIC],
-                         ids=["defaults", "dihedral_relative", "isometric_relative"])
+@pytest.mark.parametrize("config", [CFG, NEW_PHYSICS, ISOMETRIC, ADAPTIVE],
+                         ids=["defaults", "dihedral_relative", "isometric_relative", "isometric_adaptive"])
 def test_per_stage_flat_drop_equals_per_cloth(towel, config):
     per_cloth = ClothSim(towel, batch=1, config=config, solver="per_cloth")
     per_stage = ClothSim(towel, batch=2, config=config, solver="per_stage")
@@ -702,34 +710,41 @@ def test_cantilever_gives_the_bending_length_it_was_set_to(bending):
         assert row["end_speed_m_s"] < config.rest_speed, row  # it had settled
 
 
-def test_free_fall_is_not_slowed_by_the_relative_clamp():
-    """With damping 0, a dropped strip falls at g t (the relative clamp limits only how fast close
-    particles approach); the global clamp caps it at max_travel thickness / dt."""
+@pytest.mark.parametrize("solver", ["per_cloth", "per_stage"])
+def test_free_fall_is_not_slowed_by_the_relative_clamp_or_adaptive_substeps(solver):
+    """With damping 0, a dropped strip falls at g t with the relative clamp (it limits only how fast
+    close particles approach) and with adaptive substeps (a fast frame takes more, shorter
+    substeps); the global clamp at fixed substeps caps it at max_travel thickness / dt."""
     from taichi_cloth.garments import make_strip
     strip = make_strip(0.1, 0.1, 0.02)
-    for clamp in ("relative", "global"):
-        config = dataclasses.replace(NEW_PHYSICS, damping=0.0, speed_clamp=clamp)
-        sim = ClothSim(strip, 1, config)
+    for changes in ({"speed_clamp": "relative"}, {"adaptive_substeps": 8}, {}):
+        config = dataclasses.replace(NEW_PHYSICS, **{"damping": 0.0, "speed_clamp": "global", **changes})
+        sim = ClothSim(strip, 1, config, solver=solver)
         sim.reset(lifted(strip, 1.5))
         sim.step(30)  # 0.5 s, still in the air
         speed = -sim.velocities()[0][:, 2]
-        if clamp == "relative":
-            assert speed == pytest.approx(np.full_like(speed, GRAVITY * 0.5), rel=0.01)
+        if changes:
+            assert speed == pytest.approx(np.full_like(speed, GRAVITY * 0.5), rel=0.01), changes
         else:
             assert speed.max() <= config.speed_limit * 1.0001 < GRAVITY * 0.5
+        if "adaptive_substeps" in changes:  # (4.9 m/s + g frame_dt) frame_dt / (max_travel h) = 28
+            assert sim.substep_count.to_numpy()[0] == 28
 
 
+@pytest.mark.parametrize("config", [CFG, dataclasses.replace(ADAPTIVE, damping=0.0)],
+                         ids=["defaults", "isometric_adaptive_undamped"])
 @pytest.mark.parametrize("scene", ["folded", "hanging"])
-def test_layers_never_cross(scene):
+def test_layers_never_cross(scene, config):
     """A folded strip dropped from 1.5 m, and a hanging one falling onto itself: no particle passes
-    through a triangle of the cloth, checked every substep (`layer_crossings`). The default
-    physics only: dihedral bending with the relative clamp does not reach 0 yet (bench/falls.py)."""
+    through a triangle of the cloth, checked every substep (`layer_crossings`; with adaptive
+    substeps every 1/600 s). The defaults, and isometric bending falling at full speed by adaptive
+    substeps; with the relative clamp it does not reach 0 yet (bench/falls.py)."""
     from taichi_cloth.garments import make_strip
     from taichi_cloth.mesh import layer_crossings
     falls = bench_script("falls")
     strip = make_strip(0.15, 0.15, DEFAULT_SPACING)
     start = falls.folded(strip) if scene == "folded" else falls.hanging(strip)
-    crossings, landed = falls.count_crossings(strip, start, CFG, seconds=1.2)
+    crossings, landed = falls.count_crossings(strip, start, config, seconds=1.2)
     assert landed[:, 2].max() < 0.1  # it has landed
     assert crossings == 0
 
@@ -754,3 +769,5 @@ def test_new_physics_fields_are_validated():
         SimConfig(bending_length=0.0)
     with pytest.raises(ValueError, match="neighbor_margin must be > 1 with speed_clamp 'relative'"):
         SimConfig(speed_clamp="relative", neighbor_margin=1.0)
+    with pytest.raises(ValueError, match="adaptive_substeps must be >= 1"):
+        SimConfig(adaptive_substeps=0)
