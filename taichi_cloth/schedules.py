@@ -153,6 +153,14 @@ class PerStage:
             dt = self.sim.substep_dt[b]
         return dt
 
+    @ti.func
+    def time(self, b, t):
+        """Cloth b's time in the frame at the end of this substep (t at fixed substeps)."""
+        time = t
+        if ti.static(self.sim.adaptive):
+            time = self.sim.substep_time[b]
+        return time
+
     @ti.kernel
     def begin_frame(self, targets: ti.types.ndarray()):
         """ClothSim.begin_frame, its particle loop spread over threads."""
@@ -172,10 +180,7 @@ class PerStage:
         sim = self.sim
         for b, i in sim.x:
             if self.steps(b):
-                time = t
-                if ti.static(sim.adaptive):
-                    time = sim.substep_time[b]
-                sim.predict(b, i, self.dt(b), time)
+                sim.predict(b, i, self.dt(b), self.time(b, t))
 
     def stretch_and_bend(self, t):
         offsets, hinge_offsets = self.sim.color_offsets, self.sim.hinge_offsets
