@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from policy.labels import rigid_fit
-from taichi_cloth.cli import add_flags
+from taichi_cloth.cli import add_flags, given_flags
 from taichi_cloth.env import ClothUnfoldEnv
 from taichi_cloth.garments import CATEGORIES
 from taichi_cloth.primitive import pick_and_place
@@ -181,7 +181,7 @@ def main(argv=None) -> None:
     parser.add_argument("--json", default=None, help="also write the rows to this file (a JSON list)")
     add_flags(parser, SimConfig, prefix="sim_", only_given=True)
     args = parser.parse_args(argv)
-    sim_changes = {k[len("sim_"):]: v for k, v in vars(args).items() if k.startswith("sim_")}
+    sim_changes = given_flags(args, "sim_")
     categories = [c for c in args.categories.split(",") if c]
     unknown = [c for c in categories if c not in CATEGORIES]
     if unknown:

@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import sim as bench_sim  # noqa: E402  (bench/sim.py: the scenes)
-from taichi_cloth.cli import add_flags  # noqa: E402
+from taichi_cloth.cli import add_flags, given_flags  # noqa: E402
 from taichi_cloth.garments import make_garment  # noqa: E402
 from taichi_cloth.sim import ClothSim, SimConfig, init_taichi  # noqa: E402
 
@@ -34,7 +34,7 @@ def main(argv=None) -> None:
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     add_flags(parser, SimConfig, prefix="sim_", only_given=True)
     args = parser.parse_args(argv)
-    changes = {k[len("sim_"):]: v for k, v in vars(args).items() if k.startswith("sim_")}
+    changes = given_flags(args, "sim_")
     config = dataclasses.replace(SimConfig(), **changes)
     init_taichi("cpu", offline_cache=True, cpu_max_num_threads=1)
     bench_sim.REPEATS = args.repeats

@@ -8,6 +8,9 @@ build their flags with it.
 
     add_flags(parser, Config)                 # --substeps N
     config = from_flags(parser.parse_args(), Config)
+
+    add_flags(parser, Config, prefix="sim_", only_given=True)  # --sim-substeps N, or nothing
+    config = dataclasses.replace(Config(), **given_flags(parser.parse_args(), "sim_"))
 """
 import argparse
 import dataclasses
@@ -50,6 +53,12 @@ def add_flags(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tupl
         else:
             parser.add_argument(flag, dest=prefix + field.name, type=kind, default=default,
                                 help=help_text)
+
+
+def given_flags(args: argparse.Namespace, prefix: str) -> dict:
+    """The fields given on the command line of flags added with `add_flags(..., prefix,
+    only_given=True)`: {field: value}, for `dataclasses.replace`."""
+    return {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)}
 
 
 def from_flags(args: argparse.Namespace, cls, prefix: str = "", skip: tuple[str, ...] = ()):

@@ -19,7 +19,15 @@ ELASTICA_SEGMENTS = 200  # links of the discrete elastica
 
 
 def elastica_chord_angles(ratios: np.ndarray, segments: int = ELASTICA_SEGMENTS) -> np.ndarray:
-    """Chord angles (rad) of heavy elasticas clamped flat, for overhang / bending length L / c.
+    """Chord angles (rad) of heavy elasticas clamped flat, for overhang / bending length L / c."""
+    h = 1.0 / segments
+    return np.array([math.atan2(h * np.sin(theta).sum(), h * np.cos(theta).sum())
+                     for theta in elastica_link_angles(ratios, segments)])
+
+
+def elastica_link_angles(ratios: np.ndarray, segments: int = ELASTICA_SEGMENTS) -> list[np.ndarray]:
+    """The shapes of heavy elasticas clamped flat, for overhang / bending length L / c: each the
+    angles (rad, below horizontal) of its `segments` links, from the clamp to the free end.
 
     The strip is `segments` rigid links of angles theta_i below horizontal; the stable shape is the
     minimum of bending plus gravitational energy, whose gradient is the discrete elastica
@@ -39,8 +47,8 @@ def elastica_chord_angles(ratios: np.ndarray, segments: int = ELASTICA_SEGMENTS)
             theta = theta - np.clip(step, -0.2, 0.2)
             if np.abs(step).max() < 1e-12:
                 break
-        angles.append(math.atan2(h * np.sin(theta).sum(), h * np.cos(theta).sum()))
-    return np.array(angles)
+        angles.append(theta.copy())
+    return angles
 
 
 RATIOS = np.geomspace(0.2, 12.0, 100)  # L / c, ascending: the range a strip can measure

@@ -581,6 +581,21 @@ def test_every_config_field_has_help():
         assert field.metadata.get("help"), f"SimConfig.{field.name} has no help text"
 
 
+def test_given_sim_flags_change_only_those_fields():
+    # bench/ceiling.py and bench/stretch.py: --sim-FIELD flags that are given replace those fields
+    import argparse
+    from taichi_cloth.cli import add_flags, given_flags
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--episodes", type=int, default=5)
+    add_flags(parser, SimConfig, prefix="sim_", only_given=True)
+    assert given_flags(parser.parse_args(["--episodes", "3"]), "sim_") == {}
+    changes = given_flags(parser.parse_args(["--sim-substeps", "20", "--no-sim-self-collision",
+                                             "--sim-bending", "isometric"]), "sim_")
+    assert changes == {"substeps": 20, "self_collision": False, "bending": "isometric"}
+    config = dataclasses.replace(SimConfig(), **changes)
+    assert (config.substeps, config.self_collision, config.damping) == (20, False, SimConfig().damping)
+
+
 def test_demo_refuses_out_of_range_flags(capsys):
     from taichi_cloth import demo
     for flags, message in ((["--hold-frames", "-1"], "hold_frames"), (["--substeps", "0"], "substeps"),
@@ -651,6 +666,20 @@ def test_elastica_bending_length_exact_cases():
         assert bending_length(0.1, angle) == pytest.approx(0.1 / ratio, rel=2e-3)
     assert bending_length(0.1, math.radians(89.9)) is None  # softer than the overhang can measure
     assert peirce(0.1, math.radians(95.0)) is None
+
+
+def test_elastica_shape_small_and_large_deflection():
+    """The elastica's links: a stiff strip sags as a linear cantilever beam, tip drop w L^4 / (8 G)
+    = L (L / c)^3 / 8; a long one (the drape over a table edge) hangs straight down, bent only
+    within about c sqrt(c / L) of the clamp."""
+    from taichi_cloth.fabric import elastica_link_angles
+    stiff, long = elastica_link_angles(np.array([0.5, 20.0]))
+    h = 1.0 / len(stiff)
+    assert h * np.sin(stiff).sum() == pytest.approx(0.5 ** 3 / 8, rel=0.02)
+    assert np.all(np.diff(stiff) > 0) and np.all(np.diff(long) > -1e-12)  # steeper towards the free end
+    assert np.degrees(long[-1]) > 89.0
+    reach_over_c = 20.0 * h * np.cos(long).sum()  # x of the free end, in bending lengths
+    assert 0.5 * np.sqrt(1 / 20.0) < reach_over_c < 2.0 * np.sqrt(1 / 20.0)
 
 
 # ------------------------------------------------------------------ dihedral bending, fall speed

@@ -89,6 +89,26 @@ def test_reference_recipe_yanks_and_stops_early(tmp_path, garment, tasks):
         load_tasks(_rewrite(tmp_path / "yanked.npz", tmp_path / "unknown.npz", recipe="teleport"))
 
 
+def test_a_thrown_pile_is_discarded_not_stored(garment, monkeypatch):
+    # a cloth thrown beyond what the file can store (the reference recipe's yank can do that) is
+    # discarded like any pile out of view, and the generator goes on to the next attempt
+    from taichi_cloth import tasks as task_module
+    thrown = []
+
+    def lift_and_throw_the_first(sim, attempts, recipe):
+        _lift_and_drop(sim, attempts, recipe)
+        if not thrown:
+            x = sim.positions()
+            x[0, :, 0] *= 1000.0  # spread far wider than the view and the int16 grid
+            sim.set_state(x, envs=np.arange(sim.batch) == 0)
+            thrown.append(True)
+
+    monkeypatch.setattr(task_module, "_lift_and_drop", lift_and_throw_the_first)
+    made = generate_tasks(garment, n=2, seed=5, easy_fraction=0.5, batch=2)
+    assert len(made) == 2 and made.meta["discarded"] >= 1 and made.meta["attempts"] >= 4
+    assert np.abs(made.positions[..., :2]).max() <= WORKSPACE / 2
+
+
 def test_save_load_round_trip(tmp_path, tasks, garment):
     path = tmp_path / "towel.npz"
     tasks.save(path)
