@@ -8,9 +8,9 @@
 table (x <= 0) is held there, as a table's friction and the cloth's weight hold it, and the rest
 hangs over the edge for SECONDS. Its middle section (|y| under a spacing) gives the profile: how
 far the drape stands out from the edge within BEND_ZONE of the top (`reach_cm`) and how far below
-the table top it hangs (`drop_cm`). With hinge bending the same profile comes from the heavy elastica of the bending
-length (`taichi_cloth.fabric.elastica_link_angles`: a strip clamped flat is the cantilever test
-with a long overhang), `elastica_reach_cm`. `pile` row: a hard shirt task made by the reference
+the table top it hangs (`drop_cm`). With hinge bending the same profile comes from the heavy
+elastica of the bending length (`taichi_cloth.fabric.elastica_link_angles`: a strip clamped flat
+is the cantilever test with a long overhang), `elastica_reach_cm`. `pile` row: a hard shirt task made by the reference
 recipe (`taichi_cloth.tasks`, one task, seed 0) with this physics: its coverage and the height of
 the cloth seen from above (median, 90th percentile, highest). `--picture` draws each scene from
 the side (the middle section in orange, the elastica in white where it applies) and the pile from

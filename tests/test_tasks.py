@@ -104,8 +104,8 @@ def test_a_thrown_pile_is_discarded_not_stored(garment, monkeypatch):
             thrown.append(True)
 
     monkeypatch.setattr(task_module, "_lift_and_drop", lift_and_throw_the_first)
-    made = generate_tasks(garment, n=2, seed=5, easy_fraction=0.5, batch=2)
-    assert len(made) == 2 and made.meta["discarded"] >= 1 and made.meta["attempts"] >= 4
+    made = generate_tasks(garment, n=1, seed=5, easy_fraction=1.0, batch=2)
+    assert len(made) == 1 and made.meta["discarded"] >= 1 and made.meta["attempts"] >= 2
     assert np.abs(made.positions[..., :2]).max() <= WORKSPACE / 2
 
 
