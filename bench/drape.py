@@ -122,8 +122,7 @@ def pile(config: SimConfig) -> tuple[dict, list[np.ndarray]]:
     depth = np.clip(seen["depth"][0] / 0.1, 0, 1)  # 0-10 cm
     coloured = cv2.applyColorMap((255 * depth).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
     coloured[seen["mask"][0] == 0] = 0
-    side = side_view(Renderer(garment.faces, garment.n_particles, 1, resolution=PIXELS, layer=garment.layer),
-                     x.astype(np.float64), np.array([x[:, 0].mean(), 0.3]))
+    side = side_view(renderer, x.astype(np.float64), np.array([x[:, 0].mean(), 0.3]))
     return row, [label(seen["rgb"][0].copy(), f"pile from above, coverage {row['coverage']:.2f}"),
                  label(coloured, "its height, 0-10 cm"), label(side, "its side")]
 

@@ -317,7 +317,7 @@ def generate_tasks(garment: Garment, n: int, seed: int = 0, easy_fraction: float
         raise ValueError(f"n must be >= 1, got {n}")
     if recipe not in RECIPES:
         raise ValueError(f"recipe must be one of {sorted(RECIPES)}, got {recipe!r}")
-    steps = RECIPES[recipe]
+    chosen = RECIPES[recipe]
     if not 0.0 <= easy_fraction <= 1.0:
         raise ValueError(f"easy_fraction must lie in [0, 1], got {easy_fraction}")
     sim = ClothSim(garment, batch, config)
@@ -326,10 +326,10 @@ def generate_tasks(garment: Garment, n: int, seed: int = 0, easy_fraction: float
     positions, kinds, coverage = [], [], []
     attempt, discarded, t0 = 0, 0, time.perf_counter()
     while len(positions) < n:
-        attempts = [_draw_attempt(garment, seed, attempt + b, easy_fraction, config, steps)
+        attempts = [_draw_attempt(garment, seed, attempt + b, easy_fraction, config, chosen)
                     for b in range(batch)]
         attempt += batch
-        _lift_and_drop(sim, attempts, steps)
+        _lift_and_drop(sim, attempts, chosen)
         settled = sim.positions()
         slid = [_slide_into_view(settled[b], a["slide"], workspace) for b, a in enumerate(attempts)]
         # on the storage grid already, so the saved task is exactly the one measured here; a
