@@ -4,6 +4,7 @@
     python bench/sim.py --json --envs 2     # plus aggregate pick-and-place actions/s with 2 cloths
     python bench/sim.py --json --arch cuda --envs 256
     python bench/sim.py --json --physics    # only the physics options side by side (below)
+    python bench/sim.py --json --adaptive   # only adaptive substeps against fixed ones (below)
 
 Scenes: a 0.5 m square of 64 x 64 particles dropped from 0.3 m, and the default shirt; both with
 self-collision on. Then `hang_*` rows: the largest edge strain of a towel held at a corner and a
@@ -23,6 +24,12 @@ ns per distance constraint and per hinge swept alone),
 `pick_place` rows (the shirt scene's pick-and-places, wall time and the strain left, for five of
 them) and `hang` rows (largest and 99th-percentile edge strain after hanging 2 s: a towel at 1.5
 cm, the shirt at 2 and 1.5 cm).
+
+With --adaptive, only `adaptive_piles` (ms per frame on four resting shipped shirt piles) and
+`adaptive_pick_place` (the shirt scene's pick-and-place in its three directions: mean wall time,
+frames and ms per frame; the two builds lay the cloth down differently, so their frames differ),
+isometric bending with damping 1, adaptive substeps (8) and fixed ones timed in turn (about three
+minutes).
 
 - `constraint_updates_per_s_per_core`: projections per second of the simulator's own XPBD
   constraint stage (serial sweeps), next to a bare serial Gauss-Seidel distance loop in Taichi over
@@ -361,6 +368,59 @@ def physics_rows() -> list[dict]:
     return rows
 
 
+def adaptive_rows(frames: int = 20) -> list[dict]:
+    """Adaptive substeps (8) against fixed ones, on isometric bending with damping 1, timed in turn
+    (`best_walls`): ms per frame of `frames` frames from each of the shipped shirt test piles 0-3
+    (resting: nearly every frame at `substeps`), and one pick-and-place of the shirt scene."""
+    builds = {"fixed": SimConfig(bending="isometric", damping=1.0),
+              "adaptive": SimConfig(bending="isometric", damping=1.0, adaptive_substeps=8)}
+    tasks = load_tasks(default_task_file("shirt"))
+    piles = range(4)
+    sims = {name: ClothSim(tasks.garment, 1, config) for name, config in builds.items()}
+    faster = {name: 0 for name in sims}  # frames that took more than `substeps`
+    for name, sim in sims.items():
+        for k in piles:
+            sim.set_state(tasks.positions[k])
+            for _ in range(frames):
+                sim.step()
+                faster[name] += int(sim.substep_count.to_numpy()[0] > sim.config.substeps)
+
+    def pile(sim, k):
+        return lambda: sim.set_state(tasks.positions[k]), lambda: sim.step(frames)
+    walls = best_walls({(name, k): pile(sim, k) for name, sim in sims.items() for k in piles})
+    ms = {name: 1000 * sum(walls[name, k] for k in piles) / (len(piles) * frames) for name in sims}
+    rows = [{"scene": "adaptive_piles", "particles": tasks.garment.n_particles, "frames": frames,
+             "ms_per_frame": {name: round(v, 2) for name, v in ms.items()},
+             "adaptive_over_fixed": round(ms["adaptive"] / ms["fixed"], 3),
+             "frames_over_substeps": faster["adaptive"]}]
+    shirt = make_garment("shirt")
+    sims = {name: ClothSim(shirt, 1, config) for name, config in builds.items()}
+    frames = {}
+    actions = []
+    for angle in (0.0, 2.1, 4.2):  # the directions of `three_pick_places`
+        turn = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+        actions.append(((turn @ SHIRT_PICK)[None], (turn @ SHIRT_PLACE)[None]))
+
+    def pick_place(name, sim, k):
+        def run():
+            frames[name, k] = int(pick_and_place(sim, *actions[k])["frames"][0])
+        return sim.reset, run
+    for sim in sims.values():
+        sim.reset()
+        pick_and_place(sim, *actions[0])  # compile
+    walls = best_walls({(name, k): pick_place(name, sim, k) for name, sim in sims.items()
+                        for k in range(len(actions))})
+    wall = {name: sum(walls[name, k] for k in range(len(actions))) for name in sims}
+    total = {name: sum(frames[name, k] for k in range(len(actions))) for name in sims}
+    rows.append({"scene": "adaptive_pick_place", "particles": shirt.n_particles,
+                 "wall_s_mean": {name: round(v / len(actions), 3) for name, v in wall.items()},
+                 "frames_each": {name: [frames[name, k] for k in range(len(actions))] for name in sims},
+                 "ms_per_frame": {name: round(1000 * wall[name] / total[name], 2) for name in sims},
+                 "adaptive_over_fixed_per_frame": round(wall["adaptive"] * total["fixed"]
+                                                        / (wall["fixed"] * total["adaptive"]), 3)})
+    return rows
+
+
 def placement_rows(cases: int = 48) -> list[dict]:
     """Where the grasped point ends: random pick-and-places (10-30 cm) of the flat garment, each
     from the rest pose; the distance, after settling, from where the gripper put it. With the
@@ -421,11 +481,12 @@ def main():
     parser.add_argument("--envs", type=int, default=1, help="also time B cloths in one simulator")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--physics", action="store_true", help="only the physics options side by side")
+    parser.add_argument("--adaptive", action="store_true", help="only adaptive substeps against fixed ones")
     args = parser.parse_args()
     kwargs = {"cpu_max_num_threads": args.threads} if args.threads else {}
     init_taichi(args.arch, offline_cache=True, **kwargs)
-    if args.physics:
-        for row in physics_rows():
+    if args.physics or args.adaptive:
+        for row in physics_rows() if args.physics else adaptive_rows():
             print(json.dumps(row) if args.json else row, flush=True)
         return
     arch = ti.lang.impl.current_cfg().arch.name

@@ -5,6 +5,7 @@ each stage's name that runs `ClothSim`'s `ti.func` of that name over what the st
 (particles, constraints in colour order, or contact pairs). Adding a stage is adding its name to
 the list, its `ti.func` to ClothSim and its loop to both schedules here.
 """
+import numpy as np
 import taichi as ti
 
 
@@ -16,31 +17,78 @@ def check_stages(schedule, stages) -> None:
 
 @ti.data_oriented
 class PerCloth:
-    """One kernel per frame (the CPU's schedule). Its outermost loop runs over cloths, one per
-    thread; each cloth runs the stages one after another, each a serial loop over its particles or
-    constraints (Gauss-Seidel). Each stage method takes (cloth b, dt, substep time t). With adaptive
-    substeps each cloth takes its own count (`ClothSim.frame_substeps`)."""
+    """One kernel per frame at fixed substeps (the CPU's schedule). Its outermost loop runs over
+    cloths, one per thread; each cloth runs the stages one after another, each a serial loop over
+    its particles or constraints (Gauss-Seidel). Each stage method takes (cloth b, dt, substep time t).
+
+    With adaptive substeps each cloth takes its own count (`ClothSim.frame_substeps`), in two or
+    three launches: one counts, one runs the cloths that take `substeps` exactly as the fixed frame
+    does (the count and dt constants: bit for bit the fixed build's frame), and one, if any cloth
+    needs more, runs those. A loop whose count is read at run time compiles to slower code: as one
+    kernel the whole frame took 1.2-1.4 times as long, even at the same count."""
 
     def __init__(self, sim, stages: tuple[str, ...]):
         check_stages(self, stages)
         self.sim, self.stages = sim, stages
+        self.counts = np.zeros(sim.batch, np.int32)  # adaptive substeps: each cloth's this frame
 
+    def frame(self, stats, targets):
+        if not self.sim.adaptive:
+            self.fixed_frame(stats, targets)
+            return
+        self.begin_adaptive_frame(targets, self.counts)
+        faster = (self.counts != self.sim.config.substeps) & (self.sim.uploaded_active != 0)
+        if not faster.all():
+            self.adaptive_base_frame(stats)
+        if faster.any():
+            self.adaptive_faster_frame(stats)
+
+    # Taichi runs a parallel loop of a few iterations on one thread, so each loop spans (cloth,
+    # particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
     @ti.kernel
-    def frame(self, stats: ti.types.ndarray(), targets: ti.types.ndarray()):
+    def fixed_frame(self, stats: ti.types.ndarray(), targets: ti.types.ndarray()):
         sim = self.sim
-        # Taichi runs a parallel loop of a few iterations on one thread, so the loop spans
-        # (cloth, particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
         for b, first in ti.ndrange(sim.batch, sim.n_particles):
             if first == 0:
                 sim.begin_frame(b, targets)
-            if first == 0 and sim.active[b]:
-                if ti.static(sim.adaptive):
-                    n = sim.frame_substeps(b)
-                    self.substeps(b, n, sim.config.frame_dt / n)
-                else:
+                if sim.active[b]:
                     self.substeps(b, sim.config.substeps, sim.config.dt)
-            if first == 0:
                 sim.end_frame(b, stats)
+
+    @ti.kernel
+    def begin_adaptive_frame(self, targets: ti.types.ndarray(), counts: ti.types.ndarray()):
+        """Adaptive substeps: the frame starts, and each stepping cloth counts its substeps."""
+        sim = self.sim
+        for b, first in ti.ndrange(sim.batch, sim.n_particles):
+            if first == 0:
+                sim.begin_frame(b, targets)
+                counts[b] = 0
+                if sim.active[b]:
+                    counts[b] = sim.frame_substeps(b)
+
+    @ti.kernel
+    def adaptive_base_frame(self, stats: ti.types.ndarray()):
+        """Adaptive substeps, the rest of the frame for the cloths that take `substeps` and those
+        not stepping: the fixed frame's substeps."""
+        sim = self.sim
+        base = sim.config.substeps
+        for b, first in ti.ndrange(sim.batch, sim.n_particles):
+            if first == 0:  # (each test reads the fields: a local holding the count was slower)
+                if sim.active[b] and sim.substep_count[b] == base:
+                    self.substeps(b, base, sim.config.dt)
+                if not (sim.active[b] and sim.substep_count[b] != base):
+                    sim.end_frame(b, stats)
+
+    @ti.kernel
+    def adaptive_faster_frame(self, stats: ti.types.ndarray()):
+        """Adaptive substeps, the rest of the frame for the cloths that take more, each its own count."""
+        sim = self.sim
+        for b, first in ti.ndrange(sim.batch, sim.n_particles):
+            if first == 0:
+                if sim.active[b] and sim.substep_count[b] != sim.config.substeps:
+                    n = sim.substep_count[b]
+                    self.substeps(b, n, sim.config.frame_dt / n)
+                    sim.end_frame(b, stats)
 
     @ti.func
     def substeps(self, b, n, dt):

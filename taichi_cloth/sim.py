@@ -473,9 +473,7 @@ class ClothSim:
             v.z -= GRAVITY * dt
             v *= ti.max(0.0, 1.0 - self.config.damping * dt)
             if ti.static(self.config.speed_clamp == "global"):
-                limit = self.config.speed_limit  # a constant at fixed substeps
-                if ti.static(self.adaptive):
-                    limit = self.config.max_travel * self.config.thickness / dt
+                limit = self.config.speed_limit * (self.config.dt / dt)  # exactly speed_limit at `substeps`
                 speed = v.norm()
                 if speed > limit:
                     v *= limit / speed
@@ -514,7 +512,7 @@ class ClothSim:
         wi, wj = self.w[b, i], self.w[b, j]
         d = self.x[b, i] - self.x[b, j]
         length = d.norm()
-        alpha = self.alpha[c] / (dt * dt)
+        alpha = self.alpha[c] * (1.0 / (dt * dt))  # times 1/dt^2: a constant and a run-time dt give the same bits
         if wi + wj > 0.0 and length > 1e-9:
             lam = 0.0
             if ti.static(self.config.iterations > 1):
@@ -553,7 +551,7 @@ class ClothSim:
         curvature = ti.Vector([0.0, 0.0, 0.0])
         for k in ti.static(range(4)):
             curvature += q[k] * self.x[b, ids[k]]
-        alpha = self.hinge_alpha[h] / (dt * dt)
+        alpha = self.hinge_alpha[h] * (1.0 / (dt * dt))
         lam = ti.Vector([0.0, 0.0, 0.0])
         if ti.static(self.config.iterations > 1):
             if iteration > 0:
@@ -589,7 +587,7 @@ class ClothSim:
                 c -= 2.0 * ti.math.pi
             elif c < -ti.math.pi:
                 c += 2.0 * ti.math.pi
-            alpha = self.hinge_alpha[h] / (dt * dt)
+            alpha = self.hinge_alpha[h] * (1.0 / (dt * dt))
             lam = 0.0
             if ti.static(self.config.iterations > 1):
                 if iteration > 0:
@@ -745,7 +743,7 @@ class ClothSim:
     @ti.func
     def update_velocity(self, b, i, dt):
         """v = (x - x_prev) / dt."""
-        self.v[b, i] = (self.x[b, i] - self.x_prev[b, i]) / dt
+        self.v[b, i] = (self.x[b, i] - self.x_prev[b, i]) * (1.0 / dt)  # (as in xpbd_distance)
 
     # ------------------------------------------------------------ measures
     @property

@@ -361,6 +361,27 @@ def test_deterministic_and_batch_independent(towel, config):
         assert counts[0] > config.substeps == counts[1], counts
 
 
+def test_adaptive_substeps_change_nothing_while_nothing_is_fast(towel):
+    """A frame that needs no more than `substeps` is the fixed build's frame, bit for bit: a towel
+    folded over itself and dropped from 5 cm (under 1 m/s; its layers in contact) lands exactly
+    as with fixed substeps. Dropped from 0.5 m it needs more, and lands elsewhere."""
+    falls = bench_script("falls")
+    fixed_config = dataclasses.replace(ADAPTIVE, adaptive_substeps=1)
+    for height, same in ((0.05, True), (0.5, False)):
+        start = falls.folded(towel, height=height)
+        runs, most = [], 0
+        for config in (fixed_config, ADAPTIVE):
+            sim = ClothSim(towel, batch=1, config=config)
+            sim.reset(start)
+            for _ in range(40):
+                sim.step()
+                most = max(most, int(sim.substep_count.to_numpy()[0]))
+            runs.append(sim.positions())
+        assert (most == ADAPTIVE.substeps) == same, (height, most)
+        assert np.array_equal(runs[0], runs[1]) == same, height
+        assert non_neighbour_min_distance(towel, runs[1][0]) > 0.5 * ADAPTIVE.thickness
+
+
 @pytest.mark.parametrize("config", [CFG, NEW_PHYSICS, ISOMETRIC, ADAPTIVE],
                          ids=["defaults", "dihedral_relative", "isometric_relative", "isometric_adaptive"])
 def test_per_stage_flat_drop_equals_per_cloth(towel, config):
