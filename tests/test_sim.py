@@ -366,12 +366,12 @@ def test_adaptive_substeps_change_nothing_while_nothing_is_fast(towel):
     folded over itself and dropped from 5 cm (under 1 m/s; its layers in contact) lands exactly
     as with fixed substeps. Dropped from 0.5 m it needs more, and lands elsewhere."""
     falls = bench_script("falls")
-    fixed_config = dataclasses.replace(ADAPTIVE, adaptive_substeps=1)
+    sims = [ClothSim(towel, batch=1, config=config)
+            for config in (dataclasses.replace(ADAPTIVE, adaptive_substeps=1), ADAPTIVE)]
     for height, same in ((0.05, True), (0.5, False)):
         start = falls.folded(towel, height=height)
         runs, most = [], 0
-        for config in (fixed_config, ADAPTIVE):
-            sim = ClothSim(towel, batch=1, config=config)
+        for sim in sims:
             sim.reset(start)
             for _ in range(40):
                 sim.step()
