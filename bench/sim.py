@@ -157,17 +157,25 @@ def time_drop(sim: ClothSim, frames: int) -> float:
     return best_walls({"drop": (lambda: sim.reset(start_positions), lambda: sim.step(frames))})["drop"]
 
 
+def three_directions(pick: np.ndarray, place: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(picks, places), each (1, 2), of the action turned by 0, 2.1 and 4.2 rad about the centre."""
+    actions = []
+    for angle in (0.0, 2.1, 4.2):
+        c, s = np.cos(angle), np.sin(angle)
+        turn = np.array([[c, -s], [s, c]])
+        actions.append(((turn @ pick)[None], (turn @ place)[None]))
+    return actions
+
+
 def three_pick_places(sim: ClothSim, pick: np.ndarray, place: np.ndarray) -> dict:
     """One full pick-and-place of cloth 0 from the flat garment (lift, move, lower, release,
-    settle) in three directions (`pick`, `place` turned by 0, 2.1 and 4.2 rad), each timed as
+    settle) in three directions (`three_directions`), each timed as
     `best_pick_place`; per direction the wall time, frames and the edge strain it leaves."""
     pick_and_place(sim, pick[None], place[None])  # compile and warm up
     out = {"wall_s_each": [], "frames_each": [], "max_edge_strain_each": [], "p99_edge_strain_each": [],
            "edges_over_10pct_each": []}
-    for angle in (0.0, 2.1, 4.2):
-        c, s = np.cos(angle), np.sin(angle)
-        turn = np.array([[c, -s], [s, c]])
-        wall, result = best_pick_place(sim, (turn @ pick)[None], (turn @ place)[None])
+    for picks, places in three_directions(pick, place):
+        wall, result = best_pick_place(sim, picks, places)
         strains = sim.edge_strains()[0]
         out["wall_s_each"].append(round(wall, 3))
         out["frames_each"].append(int(result["frames"][0]))
@@ -377,13 +385,12 @@ def adaptive_rows(frames: int = 20) -> list[dict]:
     tasks = load_tasks(default_task_file("shirt"))
     piles = range(4)
     sims = {name: ClothSim(tasks.garment, 1, config) for name, config in builds.items()}
-    faster = {name: 0 for name in sims}  # frames that took more than `substeps`
-    for name, sim in sims.items():
-        for k in piles:
-            sim.set_state(tasks.positions[k])
-            for _ in range(frames):
-                sim.step()
-                faster[name] += int(sim.substep_count.to_numpy()[0] > sim.config.substeps)
+    adaptive, faster = sims["adaptive"], 0  # faster: its frames that took more than `substeps`
+    for k in piles:
+        adaptive.set_state(tasks.positions[k])
+        for _ in range(frames):
+            adaptive.step()
+            faster += int(adaptive.substep_count.to_numpy()[0] > adaptive.config.substeps)
 
     def pile(sim, k):
         return lambda: sim.set_state(tasks.positions[k]), lambda: sim.step(frames)
@@ -392,18 +399,15 @@ def adaptive_rows(frames: int = 20) -> list[dict]:
     rows = [{"scene": "adaptive_piles", "particles": tasks.garment.n_particles, "frames": frames,
              "ms_per_frame": {name: round(v, 2) for name, v in ms.items()},
              "adaptive_over_fixed": round(ms["adaptive"] / ms["fixed"], 3),
-             "frames_over_substeps": faster["adaptive"]}]
+             "frames_over_substeps": faster}]
     shirt = make_garment("shirt")
     sims = {name: ClothSim(shirt, 1, config) for name, config in builds.items()}
-    frames = {}
-    actions = []
-    for angle in (0.0, 2.1, 4.2):  # the directions of `three_pick_places`
-        turn = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
-        actions.append(((turn @ SHIRT_PICK)[None], (turn @ SHIRT_PLACE)[None]))
+    taken = {}  # (build, direction): frames of its pick-and-place
+    actions = three_directions(SHIRT_PICK, SHIRT_PLACE)
 
     def pick_place(name, sim, k):
         def run():
-            frames[name, k] = int(pick_and_place(sim, *actions[k])["frames"][0])
+            taken[name, k] = int(pick_and_place(sim, *actions[k])["frames"][0])
         return sim.reset, run
     for sim in sims.values():
         sim.reset()
@@ -411,10 +415,10 @@ def adaptive_rows(frames: int = 20) -> list[dict]:
     walls = best_walls({(name, k): pick_place(name, sim, k) for name, sim in sims.items()
                         for k in range(len(actions))})
     wall = {name: sum(walls[name, k] for k in range(len(actions))) for name in sims}
-    total = {name: sum(frames[name, k] for k in range(len(actions))) for name in sims}
+    total = {name: sum(taken[name, k] for k in range(len(actions))) for name in sims}
     rows.append({"scene": "adaptive_pick_place", "particles": shirt.n_particles,
                  "wall_s_mean": {name: round(v / len(actions), 3) for name, v in wall.items()},
-                 "frames_each": {name: [frames[name, k] for k in range(len(actions))] for name in sims},
+                 "frames_each": {name: [taken[name, k] for k in range(len(actions))] for name in sims},
                  "ms_per_frame": {name: round(1000 * wall[name] / total[name], 2) for name in sims},
                  "adaptive_over_fixed_per_frame": round(wall["adaptive"] * total["fixed"]
                                                         / (wall["fixed"] * total["adaptive"]), 3)})
