@@ -180,7 +180,8 @@ class _Episodes:
 
     def check_open(self) -> None:
         if self.sim.fields.freed:
-            raise RuntimeError("the environment is closed (close() freed its simulator); make a new one")
+            raise RuntimeError("the environment is closed (close(), or Taichi re-initialised since it was "
+                               "made, freed its simulator); make a new one")
 
     def reset(self, envs: np.ndarray, task_index: np.ndarray) -> None:
         """Start new episodes in `envs` from the given tasks."""

@@ -44,7 +44,14 @@ class FieldTree:
 
     @property
     def freed(self) -> bool:
-        return self._tree is None
+        """True once `free` ran, or once Taichi was re-initialised (which frees every field)."""
+        return self._tree is None or ti.lang.impl.get_runtime().prog is not self._program
+
+    def check_open(self, owner: str) -> None:
+        """A clear error, instead of a crash, for using `owner`'s fields after they were freed."""
+        if self.freed:
+            raise RuntimeError(f"{owner} is closed: its Taichi fields were freed by close() or by "
+                               "ti.init/ti.reset since it was made; make a new one")
 
     def free(self) -> None:
         """Free the fields; any later use of them is an error of the caller's. Does nothing if they

@@ -224,6 +224,7 @@ class Renderer:
 
     def _as_positions(self, x):
         """The Taichi field to rasterise and the number of cloths in it; numpy input is copied in."""
+        self._fields.check_open("this Renderer")
         batch, n = self.batch, self.n_particles
         expected = f"a Taichi vec3 field of shape ({batch}, {n}) or an array of shape ({batch}, {n}, 3) or ({n}, 3)"
         if isinstance(x, ti.Field):

@@ -275,6 +275,9 @@ class ClothSim:
         process may hold about 500 simulators and renderers). The simulator is unusable afterwards."""
         self.fields.free()
 
+    def _check_open(self) -> None:
+        self.fields.check_open("this ClothSim")
+
     # ------------------------------------------------------------------ state
     def reset(self, positions: np.ndarray | None = None, envs: np.ndarray | None = None) -> None:
         """Cloths to `positions` ((N,3) or (B,N,3); default the flat rest pose), at rest, released."""
@@ -285,6 +288,7 @@ class ClothSim:
                   envs: np.ndarray | None = None) -> None:
         """Set the positions (and velocities, default zero) of every cloth, or of those where
         `envs` (B,) is true; their grippers are released. Other cloths are left exactly as they were."""
+        self._check_open()
         x = self._batched(positions, "positions")
         v = np.zeros_like(x) if velocities is None else self._batched(velocities, "velocities")
         envs = self.env_mask(envs, "envs")
@@ -328,14 +332,17 @@ class ClothSim:
 
     def positions(self) -> np.ndarray:
         """(B, N, 3) particle positions, metres."""
+        self._check_open()
         return self.x.to_numpy()
 
     def velocities(self) -> np.ndarray:
         """(B, N, 3) particle velocities at the end of the last substep, m/s."""
+        self._check_open()
         return self.v.to_numpy()
 
     def frame_speeds(self) -> np.ndarray:
         """(B, N) distance each particle moved in the last frame / frame_dt, m/s."""
+        self._check_open()
         return np.linalg.norm(self.x.to_numpy() - self.x_frame.to_numpy(), axis=2) / self.config.frame_dt
 
     # ------------------------------------------------------------- grippers
@@ -346,12 +353,14 @@ class ClothSim:
         the highest of them (a real gripper pinches the top), pins them (inverse mass 0) and carries
         them rigidly from then on. Returns the number of particles taken per cloth (0: missed).
         """
+        self._check_open()
         return self.grippers.grasp(gripper, points, self.env_mask(envs, "envs"))
 
     def hold(self, gripper: int, particles: np.ndarray) -> np.ndarray:
         """Close `gripper` on exactly the particles where `particles` ((N,) or (B, N) bool) is set,
         e.g. the clamped end of a cantilever strip (`bench/cantilever.py`); the gripper sits at
         their mean position and carries them rigidly, as after `grasp`. Returns the count per cloth."""
+        self._check_open()
         self.grippers.check(gripper)
         held = np.asarray(particles)
         if held.dtype != bool or held.shape not in ((self.n_particles,), (self.batch, self.n_particles)):
@@ -368,14 +377,17 @@ class ClothSim:
 
     def release(self, gripper: int, envs: np.ndarray | None = None) -> None:
         """Open `gripper`: its particles get their mass back and keep the gripper's velocity."""
+        self._check_open()
         self.grippers.release(gripper, self.env_mask(envs, "envs"))
 
     def move_gripper(self, gripper: int, targets: np.ndarray) -> None:
         """Where `gripper` of each cloth (B, 3) is at the end of the next frame (linear in between)."""
+        self._check_open()
         self.grippers.move(gripper, targets)
 
     def gripper_positions(self) -> np.ndarray:
         """(B, G, 3) gripper positions at the end of the last frame (or where they grasped), m."""
+        self._check_open()
         return self.grippers.position.to_numpy()
 
     # ------------------------------------------------------------ stepping
@@ -384,6 +396,7 @@ class ClothSim:
 
         Raises ClothSimError, naming the environment, on NaN or blow-up.
         """
+        self._check_open()
         mask = self.env_mask(active, "active").astype(np.int32)
         if self.uploaded_active is None or not np.array_equal(mask, self.uploaded_active):
             self.active.from_numpy(mask)
@@ -765,6 +778,7 @@ class ClothSim:
     def neighbor_overflows(self) -> np.ndarray:
         """(B,) True where a neighbour list overflowed since the last reset: some contacts were
         not seen. Raise `SimConfig.max_neighbors` (or lower `neighbor_margin`) if this happens."""
+        self._check_open()
         return self.neighbors.overflow.to_numpy().astype(bool)
 
     def edge_strains(self) -> np.ndarray:

@@ -15,7 +15,7 @@ from taichi_cloth.primitive import PickPlaceConfig, gripper_path, pick_and_place
 from taichi_cloth.render import Renderer, flat_area
 from taichi_cloth.sim import GRAVITY, OLD_DEFAULTS, ClothSim, ClothSimError, SimConfig, edge_strains, two_ring
 from taichi_cloth.tasks import default_task_file, load_tasks
-from conftest import bench_script
+from conftest import bench_script, init_cpu
 
 COARSE = 0.03   # m particle spacing for tests
 CFG = SimConfig()                            # isometric bending, adaptive substeps, damping 1
@@ -591,6 +591,24 @@ def test_bad_inputs(towel, towel_sim):
     for bad in (-0.1, np.nan, np.inf, True):
         with pytest.raises(ValueError, match="lay_distance"):
             PickPlaceConfig(lay_distance=bad)
+
+
+def test_a_closed_simulator_or_renderer_says_so(towel, towel_sim):
+    """Fields freed by close() or by a new Taichi runtime give a clear error, not a crash."""
+    renderer = Renderer(towel.faces, towel.n_particles, batch=1, resolution=16, coverage_resolution=32)
+    x = towel_sim.positions()
+    renderer.render(x)
+    towel_sim.close()
+    renderer.close()
+    for call in (towel_sim.positions, towel_sim.step, towel_sim.reset, lambda: renderer.render(x),
+                 lambda: towel_sim.grasp(0, np.zeros((1, 2))), lambda: renderer.coverage(x, 1.0)):
+        with pytest.raises(RuntimeError, match="ClothSim is closed|Renderer is closed"):
+            call()
+    towel_sim.close()  # a second close does nothing
+    sim = ClothSim(towel, batch=1, config=CFG)
+    init_cpu()
+    with pytest.raises(RuntimeError, match="ClothSim is closed.*ti.init"):
+        sim.positions()
 
 
 def test_render_mask_matches_coverage():
