@@ -473,6 +473,7 @@ PINNED = {
 }
 
 
+@pytest.mark.users_build
 @pytest.mark.parametrize("solver, physics", sorted(PINNED))
 def test_positions_match_pinned_hashes(solver, physics):
     """A tilted drop and a short pick-and-place that folds a side of the coarse shirt onto itself
