@@ -220,16 +220,32 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
     return files
 
 
+def evaluation_envs(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10,
+                    pick_place=None) -> ClothUnfoldVectorEnv:
+    """The environments `evaluate` plays `policy` in. Policies of the same resolution can share
+    them: every episode starts from its task with its own random stream, so the results are those of
+    fresh environments, and the simulator's kernels are compiled once instead of once per policy."""
+    return ClothUnfoldVectorEnv(min(num_envs, episodes), category=None, tasks=tasks_path,
+                                resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled",
+                                render_resolution=RENDER_SIZE, pick_place=pick_place)
+
+
 def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10, progress=None,
-             pictures: dict | None = None, pick_place=None) -> dict:
+             pictures: dict | None = None, pick_place=None, envs: ClothUnfoldVectorEnv | None = None) -> dict:
     """Run the first `episodes` tasks of a file and return per-episode metrics. `pictures`, if
     given, maps task indices to empty lists; each receives one dict per step of that task's episode
     ({"frame", "world", "coverage", "index", "images", "mask"}: the state before the step, the
     action, and the policy's input), then {"frame", "coverage"} of the final state. `pick_place`: the
-    primitive's settings (a PickPlaceConfig; default the code's)."""
-    envs = ClothUnfoldVectorEnv(min(num_envs, episodes), category=None, tasks=tasks_path,
-                                resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled",
-                                render_resolution=RENDER_SIZE, pick_place=pick_place)
+    primitive's settings (a PickPlaceConfig; default the code's). `envs`: environments from
+    `evaluation_envs` with the same arguments, left open for the next policy (default: made here
+    and closed at the end)."""
+    own = envs is None
+    if own:
+        envs = evaluation_envs(policy, tasks_path, episodes, num_envs, max_steps, pick_place)
+    elif envs.single_observation_space["rgb"].shape[0] != policy.resolution:
+        raise ValueError(f"the environments render {envs.single_observation_space['rgb'].shape[0]}-pixel "
+                         f"observations, the policy takes {policy.resolution}: make them with "
+                         "evaluation_envs for this policy")
     B, pictures = envs.num_envs, {} if pictures is None else pictures
     policy.begin()
     out = {k: [] for k in ("task", "initial", "final", "best", "steps", "end_reason")}
@@ -278,7 +294,8 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
             out[key] += list(value[:n])
         if progress is not None:
             progress.update(n)
-    envs.close()
+    if own:
+        envs.close()
     result = {k: np.array(v) for k, v in out.items() if k != "end_reason"}
     return {**result, "end_reason": [str(r) for r in out["end_reason"]], "improved": improved, "actions": actions}
 
@@ -450,13 +467,18 @@ def main(argv=None) -> dict:
     table, started = {}, time.perf_counter()
     with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
         for category, path in files.items():
-            pictures = {}
+            pictures, envs = {}, {}  # envs: one set per observation resolution, shared by the policies
             for spec, policy in policies.items():
                 bar.set_description(f"{spec} on {category}")
                 pictures[spec] = {t: [] for t in args.draw}
+                if policy.resolution not in envs:
+                    envs[policy.resolution] = evaluation_envs(policy, path, args.episodes, args.num_envs,
+                                                              args.max_steps, pick_place)
                 result = evaluate(policy, path, args.episodes, args.num_envs, args.max_steps, bar, pictures[spec],
-                                  pick_place)
+                                  pick_place, envs[policy.resolution])
                 table.setdefault(spec, {})[category] = summarise(result)
+            for shared in envs.values():
+                shared.close()
             if args.draw:
                 for p in save_pictures(pictures, category, Path(args.out), policies, args.mp4):
                     tqdm.write(f"wrote {p}")

@@ -73,8 +73,16 @@ def test_random_policy_episodes(towel):
     alone = evaluation.evaluate(policy, str(towel), episodes=3, num_envs=1, max_steps=2)
     for key in ("final", "best", "steps"):
         np.testing.assert_array_equal(alone[key], result[key])
-    other_seed = evaluation.evaluate(evaluation.RandomPolicy.of_preset("cpu", seed=1), str(towel), 3, 2, 2)
+    other_policy = evaluation.RandomPolicy.of_preset("cpu", seed=1)
+    shared = evaluation.evaluation_envs(other_policy, str(towel), episodes=3, num_envs=2, max_steps=2)
+    other_seed = evaluation.evaluate(other_policy, str(towel), 3, 2, 2, envs=shared)
     assert not np.array_equal(other_seed["final"], result["final"])
+    # environments that another policy played in give the numbers of fresh ones
+    again = evaluation.evaluate(policy, str(towel), 3, 2, 2, envs=shared)
+    for key in ("final", "best", "steps"):
+        np.testing.assert_array_equal(again[key], result[key])
+    assert not shared.closed  # the caller's to close
+    shared.close()
 
 
 def test_an_environment_without_valid_actions_ends_with_its_reason(towel):

@@ -260,10 +260,13 @@ def test_gripper_path_descends_on_a_slant():
 
 
 def test_placed_point_lands_near_place_point(towel, towel_sim):
-    """On the old defaults the placed point lands within 2 cm; on today's this one case lands 4.8 cm
-    off (over 24 random cases the median is as before, docs/experiments.md), so that part runs on
-    the old defaults, and lowering to one thickness and holding, on both."""
-    sim = ClothSim(towel, batch=1, config=DISTANCE)
+    """At the release the gripper has put the held particles exactly where it was sent. After
+    settling, over 12 random pick-and-places of 10-30 cm from the flat towel, the median grasped
+    point lies within 2 cm of it: on today's defaults, and lowered to one thickness and held, on
+    the old defaults too (medians 0.9-1.4 cm with Taichi's default build and the tests'). One case
+    alone is chaotic: the one below lands 1.1 cm off on the old defaults with the default build
+    and 3.1 cm with the tests' build."""
+    sim = towel_sim
     sim.reset()
     pick = np.array([[0.1, 0.05]])
     place = np.array([[-0.15, -0.05]])
@@ -273,24 +276,31 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     for target in gripper_path(sim.gripper_positions()[0, 0], place[0], PickPlaceConfig(), CFG.frame_dt):
         sim.move_gripper(0, target[None])
         sim.step()
-    # at the release the gripper has put the held particles exactly there ...
     offset = sim.positions()[0, held].mean(axis=0) - start
     np.testing.assert_allclose(offset[:2], place[0] - pick[0], atol=1e-3)
-    sim.release(0)
-    assert sim.settle(max_frames=90)[0] < 90, "the placed towel did not come to rest"
-    # ... and after settling the point lies within 2 cm of it (1.1 cm; lowered straight down,
-    # `lay_distance=0`, 2.1 cm: the cloth hanging below the gripper buckles under it)
-    def error():
-        return np.linalg.norm((sim.positions()[0, held].mean(axis=0) - start)[:2] - (place[0] - pick[0]))
 
-    print(f"placed point off by {error() * 100:.1f} cm after settling")
-    assert error() < 0.02
-    lower_and_hold = PickPlaceConfig(place_height=CFG.thickness, hold_frames=20)
-    for sim in (sim, towel_sim):
-        sim.reset()
-        assert pick_and_place(sim, pick, place, lower_and_hold)["settled"][0]
-        print(f"lowered to one thickness and held: off by {error() * 100:.1f} cm")
-        assert error() < 0.02
+    def errors(sim, picks, places, way):
+        """Distance (B,) of each cloth's grasped point, after the pick-and-place, from its place."""
+        sim.grasp(0, picks)
+        held = sim.grippers.grip.to_numpy() == 0
+        sim.release(0)
+        starts = np.stack([x[h].mean(axis=0) for x, h in zip(sim.positions(), held)])
+        assert pick_and_place(sim, picks, places, way)["settled"].all(), "a placed towel did not come to rest"
+        moved = np.stack([x[h].mean(axis=0) for x, h in zip(sim.positions(), held)]) - starts
+        return np.linalg.norm(moved[:, :2] - (places - picks), axis=1)
+
+    rng = np.random.default_rng(0)
+    picks = towel.rest_positions[rng.integers(towel.n_particles, size=12), :2].astype(np.float64)
+    angles, lengths = rng.uniform(0, 2 * np.pi, 12), rng.uniform(0.1, 0.3, 12)
+    places = np.clip(picks + lengths[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1), -0.5, 0.5)
+    held_down = PickPlaceConfig(place_height=CFG.thickness, hold_frames=20)
+    for config, ways in ((CFG, (PickPlaceConfig(), held_down)), (DISTANCE, (held_down,))):
+        sim = ClothSim(towel, batch=12, config=config)
+        for way in ways:
+            sim.reset()
+            off = errors(sim, picks, places, way)
+            print(f"{way.hold_frames} frames held: placed points off by {np.round(off * 100, 1)} cm")
+            assert np.median(off) < 0.02
 
 
 @pytest.mark.parametrize("config, margins", [(CFG, (0.7, 2.5)), (DISTANCE, (0.7, 2.5)), (ISOMETRIC, (1.2, 2.5))],
@@ -317,6 +327,7 @@ def test_neighbour_search_does_not_change_the_physics(config, margins):
     np.testing.assert_array_equal(results[0], results[1])
 
 
+@pytest.mark.users_build  # one pile: how full its lists get depends on the last bits
 def test_default_capacity_holds_a_pressed_pile():
     """The default shirt laid on itself (a place_shirt case of bench/sim.py that overflowed the
     old capacity), lowered to one thickness and held there: the gripper presses the held layer into
