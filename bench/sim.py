@@ -429,6 +429,31 @@ def adaptive_rows(frames: int = 20) -> list[dict]:
     return rows
 
 
+def place_cases(garment, cases: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(cases, 2) picks and places, m: a random particle of the flat garment, moved 10-30 cm in a
+    random direction (kept on the table)."""
+    rng = np.random.default_rng(seed)
+    picks, places = [], []
+    for _ in range(cases):
+        pick = garment.rest_positions[rng.integers(garment.n_particles), :2].astype(np.float64)
+        angle, length = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.3)
+        picks.append(pick)
+        places.append(np.clip(pick + length * np.array([np.cos(angle), np.sin(angle)]), -0.5, 0.5))
+    return np.array(picks), np.array(places)
+
+
+def placement_errors(sim: ClothSim, picks, places, pick_place: PickPlaceConfig) -> tuple[np.ndarray, dict]:
+    """Each cloth's pick-and-place from its present state, and how far (B,) its grasped point
+    ended, after settling, from where the gripper put it; with pick_and_place's result."""
+    sim.grasp(0, picks)
+    held = sim.grippers.grip.to_numpy() == 0
+    sim.release(0)
+    starts = np.stack([x[h].mean(axis=0) for x, h in zip(sim.positions(), held)])
+    result = pick_and_place(sim, picks, places, pick_place)
+    moved = np.stack([x[h].mean(axis=0) for x, h in zip(sim.positions(), held)]) - starts
+    return np.linalg.norm(moved[:, :2] - (places - picks), axis=1), result
+
+
 def placement_rows(cases: int = 48) -> list[dict]:
     """Where the grasped point ends: random pick-and-places (10-30 cm) of the flat garment, each
     from the rest pose; the distance, after settling, from where the gripper put it. With the
@@ -437,21 +462,12 @@ def placement_rows(cases: int = 48) -> list[dict]:
     for category, spacing in (("towel", 0.03), ("shirt", 0.015)):
         g = make_garment(category, seed=0, spacing=spacing)
         sim = ClothSim(g, batch=1, config=SimConfig())
+        picks, places = place_cases(g, cases)
         for name, pick_place in (("", PickPlaceConfig()), ("_straight_down", PickPlaceConfig(lay_distance=0.0))):
-            rng = np.random.default_rng(0)
             errors, overflows = [], 0
-            for _ in range(cases):
+            for pick, place in zip(picks, places):
                 sim.reset()
-                pick = g.rest_positions[rng.integers(g.n_particles), :2].astype(np.float64)
-                angle, length = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.3)
-                place = np.clip(pick + length * np.array([np.cos(angle), np.sin(angle)]), -0.5, 0.5)
-                sim.grasp(0, pick[None])
-                held = sim.grippers.grip.to_numpy()[0] == 0
-                sim.release(0)
-                start = sim.positions()[0, held].mean(axis=0)
-                pick_and_place(sim, pick[None], place[None], pick_place)
-                moved = sim.positions()[0, held].mean(axis=0) - start
-                errors.append(float(np.linalg.norm(moved[:2] - (place - pick))))
+                errors.append(float(placement_errors(sim, pick[None], place[None], pick_place)[0][0]))
                 overflows += int(sim.neighbor_overflows()[0])
             errors = np.array(errors)
             rows.append({"scene": f"place_{category}{name}", "spacing": spacing, "cases": cases,

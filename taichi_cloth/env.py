@@ -179,9 +179,7 @@ class _Episodes:
                 part.close()
 
     def check_open(self) -> None:
-        if self.sim.fields.freed:
-            raise RuntimeError("the environment is closed (close(), or Taichi re-initialised since it was "
-                               "made, freed its simulator); make a new one")
+        self.sim.fields.check_open("the environment")
 
     def reset(self, envs: np.ndarray, task_index: np.ndarray) -> None:
         """Start new episodes in `envs` from the given tasks."""

@@ -7,9 +7,8 @@ The tests compile with Taichi's IR optimisation passes off (`advanced_optimizati
 for the scripts they start, through `TI_ADVANCED_OPTIMIZATION`): LLVM still optimises the machine
 code, so the kernels run as fast, but they compile in under half the time (a coarse towel's
 simulator built and through a pick-and-place in 7.6 s against 17.6 s; docs/benchmarks.md), and
-compiling is most of what the tests do. The float
-bits differ from the default build's, so the tests that pin bits users get
-(`@pytest.mark.users_build`) run on Taichi's defaults.
+compiling is most of what the tests do. The float bits differ from the default build's, so the
+tests that pin bits users get (`@pytest.mark.users_build`) run on Taichi's defaults.
 """
 import importlib.util
 import os

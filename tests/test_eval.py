@@ -82,6 +82,8 @@ def test_random_policy_episodes(towel):
     for key in ("final", "best", "steps"):
         np.testing.assert_array_equal(again[key], result[key])
     assert not shared.closed  # the caller's to close
+    with pytest.raises(ValueError, match="64-pixel observations, the policy takes 128"):
+        evaluation.evaluate(evaluation.RandomPolicy.of_preset("paper"), str(towel), 3, 2, 2, envs=shared)
     shared.close()
 
 

@@ -263,7 +263,7 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     """At the release the gripper has put the held particles exactly where it was sent. After
     settling, over 12 random pick-and-places of 10-30 cm from the flat towel, the median grasped
     point lies within 2 cm of it: on today's defaults, and lowered to one thickness and held, on
-    the old defaults too (medians 0.9-1.4 cm with Taichi's default build and the tests'). One case
+    the old defaults too (medians 0.5-1.2 cm with Taichi's default build and the tests'). One case
     alone is chaotic: the one below lands 1.1 cm off on the old defaults with the default build
     and 3.1 cm with the tests' build."""
     sim = towel_sim
@@ -279,26 +279,15 @@ def test_placed_point_lands_near_place_point(towel, towel_sim):
     offset = sim.positions()[0, held].mean(axis=0) - start
     np.testing.assert_allclose(offset[:2], place[0] - pick[0], atol=1e-3)
 
-    def errors(sim, picks, places, way):
-        """Distance (B,) of each cloth's grasped point, after the pick-and-place, from its place."""
-        sim.grasp(0, picks)
-        held = sim.grippers.grip.to_numpy() == 0
-        sim.release(0)
-        starts = np.stack([x[h].mean(axis=0) for x, h in zip(sim.positions(), held)])
-        assert pick_and_place(sim, picks, places, way)["settled"].all(), "a placed towel did not come to rest"
-        moved = np.stack([x[h].mean(axis=0) for x, h in zip(sim.positions(), held)]) - starts
-        return np.linalg.norm(moved[:, :2] - (places - picks), axis=1)
-
-    rng = np.random.default_rng(0)
-    picks = towel.rest_positions[rng.integers(towel.n_particles, size=12), :2].astype(np.float64)
-    angles, lengths = rng.uniform(0, 2 * np.pi, 12), rng.uniform(0.1, 0.3, 12)
-    places = np.clip(picks + lengths[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1), -0.5, 0.5)
+    bench = bench_script("sim")
+    picks, places = bench.place_cases(towel, 12)
     held_down = PickPlaceConfig(place_height=CFG.thickness, hold_frames=20)
     for config, ways in ((CFG, (PickPlaceConfig(), held_down)), (DISTANCE, (held_down,))):
         sim = ClothSim(towel, batch=12, config=config)
         for way in ways:
             sim.reset()
-            off = errors(sim, picks, places, way)
+            off, result = bench.placement_errors(sim, picks, places, way)
+            assert result["settled"].all(), "a placed towel did not come to rest"
             print(f"{way.hold_frames} frames held: placed points off by {np.round(off * 100, 1)} cm")
             assert np.median(off) < 0.02
 
