@@ -390,8 +390,8 @@ def test_adaptive_substeps_change_nothing_while_nothing_is_fast(towel):
         assert non_neighbour_min_distance(towel, runs[1][0]) > 0.5 * CFG.thickness
 
 
-@pytest.mark.parametrize("config", [CFG, NEW_PHYSICS, ISOMETRIC, DISTANCE],
-                         ids=["defaults", "dihedral_relative", "isometric_relative", "distance"])
+# isometric bending runs in the defaults and the relative clamp in dihedral_relative
+@pytest.mark.parametrize("config", [CFG, NEW_PHYSICS, DISTANCE], ids=["defaults", "dihedral_relative", "distance"])
 def test_per_stage_flat_drop_equals_per_cloth(towel, config):
     per_cloth = ClothSim(towel, batch=1, config=config, solver="per_cloth")
     per_stage = ClothSim(towel, batch=2, config=config, solver="per_stage")
@@ -416,9 +416,10 @@ def test_per_stage_agrees_with_per_cloth_on_a_pile():
     """On a pile the two schedules differ: self-collision is Gauss-Seidel in place per cloth and
     Jacobi (gathered) per stage. From the first shirt test task (a settled crumpled pile, contacts
     everywhere) both take the same short pick-and-place of its top particle and must agree as
-    physics. Over the first 8 tasks the two ended at most 0.032 apart in coverage, 21% in mean
-    height and a factor 2.2 in the largest edge strain (Jacobi is softer: lower piles, less
-    stretch), with no pair closer than 0.52 thickness; this task: 0.002, 7%, 1.5 and 0.64."""
+    physics. On the first 8 tasks of the old-physics set the two ended at most 0.032 apart in
+    coverage, 21% in mean height and a factor 2.2 in the largest edge strain (Jacobi is softer:
+    lower piles, less stretch), with no pair closer than 0.52 thickness; on the first task of
+    today's set: 0.001, 2% and 1.7."""
     tasks = load_tasks(default_task_file("shirt"), "shirt")
     garment, start = tasks.garment, tasks.positions[:1]
     area = flat_area(garment.rest_positions, garment.faces)
