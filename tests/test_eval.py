@@ -230,7 +230,7 @@ def test_the_table_plays_the_first_checkpoints_primitive(towel, tmp_path, capsys
     assert alone["pick_place"] == asdict(PickPlaceConfig()) and notes == []  # no checkpoint: the code's
     with pytest.raises(SystemExit, match="lay_distance"):
         run("--policy", "clothppo", "--lay-distance", "-1")
-    unrecorded = edited_checkpoint(tmp_path, "unrecorded.pt", pick_place=None)  # from before the record
+    unrecorded = edited_checkpoint(tmp_path, "unrecorded.pt", pick_place=None, version=1)  # from before the record
     assert run("--policy", unrecorded)[0]["pick_place"]["lay_distance"] == 0.0
 
 
