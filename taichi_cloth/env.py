@@ -1,4 +1,4 @@
-"""Cloth unfolding as a Gymnasium environment: one pick-and-place per step, reward from coverage.
+"""Cloth unfolding as a Gymnasium environment: one pick-and-place (or fling) per step, reward from coverage.
 
     import gymnasium as gym, taichi_cloth
     env = gym.make("ClothUnfold-v0", category="shirt")   # assets/tasks/shirt-test.npz
@@ -16,6 +16,12 @@ Action: a Box of 4 floats, pick (x, y) and place (x, y) on the table, in metres
 (`action_scale="unit"`, normalised as most RL libraries expect); `info["action_metres"]` has it in
 metres either way. A step grasps the top layer at the pick point, lifts, carries, lowers, releases
 and lets the cloth settle (`primitive.py`, settings in `pick_place=PickPlaceConfig(...)`).
+
+`primitives` chooses what a step does: ("place",) (default, as above), ("fling",) or both. With
+("fling",) the Box of 4 floats is the two grasp points (x, y) of the dual-arm fling (settings in
+`fling=FlingConfig(...)`): both grippers grasp, lift, pull the cloth taut, swing it forward and back
+while lowering, and let go. With two primitives the action space is a `OneOf` of their Boxes: an
+action is (k, four floats), k indexing `primitives` (`info["primitive"]` names the one run).
 
 Reward (the paper's, from coverage c = projected area / flat area): on a step that raised the
 coverage, +20 * (c_t - c_{t-1}), or +5 instead when c_t > 0.9; otherwise -1. The variants differ
@@ -43,12 +49,13 @@ from gymnasium.vector.utils import batch_space
 
 from .files import write_video
 from .garments import CATEGORIES
-from .primitive import PickPlaceConfig, pick_and_place
+from .primitive import FlingConfig, PickPlaceConfig, fling, pick_and_place
 from .render import WORKSPACE, Camera, Renderer, flat_area
 from .sim import ClothSim, SimConfig, init_taichi
 from .tasks import TaskSet, default_task_file, load_tasks
 
 REWARDS = ("threshold", "over", "immediate")
+PRIMITIVES = ("place", "fling")
 SUCCESS_COVERAGE = 0.95   # coverage that counts as unfolded
 BONUS_COVERAGE = 0.9      # above this an improving step earns BONUS_REWARD instead of the gain
 BONUS_REWARD = 5.0
@@ -88,7 +95,8 @@ class _Episodes:
 
     def __init__(self, batch: int, category: str | None, tasks, resolution: int, max_steps: int,
                  reward: str, sim_config: SimConfig | None, pick_place: PickPlaceConfig,
-                 arch: str, render_resolution: int, action_scale: str, observation_dtype: str):
+                 arch: str, render_resolution: int, action_scale: str, observation_dtype: str,
+                 primitives: tuple[str, ...] = ("place",), fling_config: FlingConfig = FlingConfig()):
         if category is not None and category not in CATEGORIES:
             raise ValueError(f"unknown category {category!r}; choose one of {CATEGORIES}")
         if reward not in REWARDS:
@@ -99,6 +107,7 @@ class _Episodes:
             raise ValueError(f"action_scale must be one of {ACTION_SCALES}, got {action_scale!r}")
         if observation_dtype not in OBSERVATION_DTYPES:
             raise ValueError(f"observation_dtype must be one of {OBSERVATION_DTYPES}, got {observation_dtype!r}")
+        self.primitives = check_primitives(primitives)
         if isinstance(tasks, TaskSet):
             if category is not None and tasks.garment.category != category:
                 raise ValueError(f"the task set holds {tasks.garment.category} tasks, but category "
@@ -114,6 +123,9 @@ class _Episodes:
         self.pick_place = pick_place
         self.sim_config = self.tasks.sim_config if sim_config is None else sim_config
         pick_place.check_fits(self.sim_config)  # at construction, not at the first step
+        if "fling" in self.primitives:
+            fling_config.check_fits(self.sim_config)
+        self.fling_config = fling_config
         self.workspace = float(self.tasks.meta.get("workspace", WORKSPACE))
         self.sim = ClothSim(garment, batch, self.sim_config)
         colour = CATEGORY_COLOURS.get(garment.category, CATEGORY_COLOURS["shirt"])
@@ -128,7 +140,8 @@ class _Episodes:
         self.metres_per_unit = half if action_scale == "unit" else 1.0  # action x this = metres
         bound = 1.0 if action_scale == "unit" else half
         self.action_bound = float(np.float32(bound))  # what the float32 Box admits
-        self.single_action_space = spaces.Box(-bound, bound, shape=(4,), dtype=np.float32)
+        boxes = tuple(spaces.Box(-bound, bound, shape=(4,), dtype=np.float32) for _ in self.primitives)
+        self.single_action_space = boxes[0] if len(boxes) == 1 else spaces.OneOf(boxes)
         R = resolution
         if observation_dtype == "uint8":
             depth, mask = spaces.Box(0, 255, (R, R, 1), np.uint8), spaces.Box(0, 255, (R, R, 1), np.uint8)
@@ -144,16 +157,24 @@ class _Episodes:
         self.ended = np.ones(B, dtype=bool)  # no episode yet: every environment waits for a reset
         self.end_reason = np.full(B, None, dtype=object)
         self.last_action = np.full((B, 4), np.nan)
+        self.last_primitive = np.full(B, None, dtype=object)
         self._images = None
 
     # ------------------------------------------------------------------ input checks
-    def check_actions(self, actions, envs: np.ndarray) -> np.ndarray:
-        """Actions (B, 4) in the action space's units -> metres; a bad row is a clear error."""
-        a = np.asarray(actions, dtype=np.float64)
+    def check_actions(self, actions, envs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Actions in the action space's form and units -> (primitive index (B,), points (B, 4) in
+        metres); a bad row is a clear error. With several primitives `actions` holds one
+        (k, four floats) per environment."""
         unit = "in [-1, 1]" if self.action_scale == "unit" else "in metres"
+        meaning = {"place": "pick x, pick y, place x, place y", "fling": "x, y of the first and of the second grasp"}
+        kinds = np.zeros(self.batch, dtype=np.int64)
+        if len(self.primitives) > 1:
+            kinds, actions = self.split_one_of(actions, envs)
+        a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.batch, 4):
+            what = " or ".join(f"{name}: {meaning[name]}" for name in self.primitives)
             raise ValueError(f"action must have shape {(4,) if self.batch == 1 else (self.batch, 4)}"
-                             f" (pick x, pick y, place x, place y {unit}), got {np.shape(actions)}")
+                             f" ({what} {unit}), got {np.shape(actions)}")
         for b in np.flatnonzero(envs):
             where = "" if self.batch == 1 else f"environment {b}: "
             if not np.isfinite(a[b]).all():
@@ -161,10 +182,32 @@ class _Episodes:
             if (np.abs(a[b]) > self.action_bound).any():
                 units = (" (action_scale 'unit': +-1 are the workspace's edges)" if self.action_scale == "unit"
                          else " m")
-                raise ValueError(f"{where}action {a[b].tolist()} leaves the workspace: pick and place "
+                raise ValueError(f"{where}action {a[b].tolist()} leaves the workspace: its points' "
                                  f"x and y must lie in [-{self.action_bound:.4g}, "
                                  f"{self.action_bound:.4g}]{units}")
-        return a * self.metres_per_unit
+        return kinds, a * self.metres_per_unit
+
+    def split_one_of(self, actions, envs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One (k, four floats) per environment (a OneOf action; for a vector environment a tuple of
+        B of them) -> the indices k (B,) and the rows (B, 4); rows of environments not in `envs`
+        are not read."""
+        n = len(self.primitives)
+        form = (f"(k, four floats) with k in [0, {n}) indexing primitives {self.primitives}"
+                + ("" if self.batch == 1 else f", one per environment ({self.batch})"))
+        rows = [actions] if self.batch == 1 else actions
+        if not isinstance(rows, (tuple, list)) or len(rows) != self.batch:
+            raise ValueError(f"action must be {form}, got {actions!r}")
+        kinds, points = np.zeros(self.batch, dtype=np.int64), np.zeros((self.batch, 4))
+        for b in np.flatnonzero(envs):
+            row = rows[b]
+            if not isinstance(row, (tuple, list)) or len(row) != 2 or np.size(row[1]) != 4:
+                raise ValueError(f"action must be {form}, got {row!r}")
+            k = row[0]
+            if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)) or not 0 <= k < n:
+                raise ValueError(f"action's primitive index must be an integer in [0, {n}) "
+                                 f"(primitives {self.primitives}), got {k!r}")
+            kinds[b], points[b] = int(k), np.asarray(row[1], dtype=np.float64).reshape(4)
+        return kinds, points
 
     def check_task_index(self, index) -> int:
         if isinstance(index, (bool, np.bool_)) or int(index) != index or not 0 <= index < len(self.tasks):
@@ -192,16 +235,30 @@ class _Episodes:
         self.ended[envs] = False
         self.end_reason[envs] = None
         self.last_action[envs] = np.nan
+        self.last_primitive[envs] = None
         self._observe()
         self.coverage[envs] = self._coverage_now[envs]
         self.initial_coverage[envs] = self.coverage[envs]
 
-    def act(self, actions: np.ndarray, envs: np.ndarray) -> dict:
-        """One pick-and-place in each of `envs` (checked actions); returns per-env results."""
+    def act(self, kinds: np.ndarray, actions: np.ndarray, envs: np.ndarray) -> dict:
+        """One action in each of `envs` (checked: primitive indices (B,), points (B, 4) in metres):
+        the cloths of each primitive run together; returns per-env results."""
         self.check_open()
         previous = self.coverage.copy()
-        result = pick_and_place(self.sim, actions[:, :2], actions[:, 2:], self.pick_place, envs)
+        result = {"grasped": np.zeros(self.batch, dtype=bool), "frames": np.zeros(self.batch, dtype=np.int64),
+                  "settled": np.zeros(self.batch, dtype=bool)}
+        for k, name in enumerate(self.primitives):
+            these = envs & (kinds == k)
+            if not these.any():
+                continue
+            if name == "place":
+                done = pick_and_place(self.sim, actions[:, :2], actions[:, 2:], self.pick_place, these)
+            else:
+                done = fling(self.sim, actions[:, :2], actions[:, 2:], self.fling_config, these)
+            for key in result:
+                result[key] = np.where(these, done[key], result[key])
         self.last_action[envs] = actions[envs]
+        self.last_primitive[envs] = np.array(self.primitives, dtype=object)[kinds[envs]]
         self.steps[envs] += 1
         self._observe()
         coverage = np.where(envs, self._coverage_now, previous)
@@ -250,6 +307,7 @@ class _Episodes:
                 "grasped": bool(result["grasped"][b]) if stepped else False,
                 "frames": int(result["frames"][b]) if stepped else 0,
                 "action_metres": self.last_action[b].copy(),
+                "primitive": self.last_primitive[b],
                 "step": int(self.steps[b]), "task_index": int(self.task_index[b]),
                 "end_reason": self.end_reason[b]}
 
@@ -267,20 +325,36 @@ class _Episodes:
         camera = self._frame_renderer.camera
         for b in range(self.batch):
             if np.isfinite(actions[b]).all():
-                draw_action(rgb[b], camera, actions[b])
+                draw_action(rgb[b], camera, actions[b], self.last_primitive[b] or self.primitives[0])
         return rgb
 
 
-def draw_action(image: np.ndarray, camera: Camera, action: np.ndarray) -> None:
-    """Draw a pick (dot) and place (arrow) in world coordinates onto an RGB image, in place."""
+def draw_action(image: np.ndarray, camera: Camera, action: np.ndarray, primitive: str = "place") -> None:
+    """Draw an action in world coordinates onto an RGB image, in place: a pick (dot) and place
+    (arrow), or a fling's two grasps (dots joined by a line)."""
     scale = image.shape[0] / 128
     (r0, c0), (r1, c1) = (camera.world_to_pixel(action[0], action[1]),
                           camera.world_to_pixel(action[2], action[3]))
-    pick = (int(round(float(c0))), int(round(float(r0))))
-    place = (int(round(float(c1))), int(round(float(r1))))
+    first = (int(round(float(c0))), int(round(float(r0))))
+    second = (int(round(float(c1))), int(round(float(r1))))
     thickness = max(1, int(round(scale)))
-    cv2.arrowedLine(image, pick, place, (255, 255, 255), thickness, cv2.LINE_AA, tipLength=0.2)
-    cv2.circle(image, pick, max(2, int(round(2 * scale))), (40, 220, 255), -1, cv2.LINE_AA)
+    radius = max(2, int(round(2 * scale)))
+    if primitive == "fling":
+        cv2.line(image, first, second, (255, 255, 255), thickness, cv2.LINE_AA)
+        for point in (first, second):
+            cv2.circle(image, point, radius, (40, 220, 255), -1, cv2.LINE_AA)
+        return
+    cv2.arrowedLine(image, first, second, (255, 255, 255), thickness, cv2.LINE_AA, tipLength=0.2)
+    cv2.circle(image, first, radius, (40, 220, 255), -1, cv2.LINE_AA)
+
+
+def check_primitives(primitives) -> tuple[str, ...]:
+    """A non-empty tuple of distinct names from PRIMITIVES (a single name is taken as a tuple of one)."""
+    names = (primitives,) if isinstance(primitives, str) else tuple(primitives)
+    if not names or len(set(names)) != len(names) or any(n not in PRIMITIVES for n in names):
+        raise ValueError(f"primitives must be distinct names from {PRIMITIVES}, e.g. ('place',) or "
+                         f"('place', 'fling'), got {primitives!r}")
+    return names
 
 
 class _PublicViews:
@@ -288,18 +362,15 @@ class _PublicViews:
     _episodes: _Episodes
 
     def _setup(self, batch: int, render_mode, category, tasks, resolution, max_steps, reward,
-               sim_config, pick_place, render_resolution, arch, action_scale, observation_dtype) -> None:
+               sim_config, pick_place, render_resolution, arch, action_scale, observation_dtype,
+               primitives=("place",), fling_config=None) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if pick_place is None:
-            pick_place = PickPlaceConfig()
-        elif isinstance(pick_place, dict):  # e.g. from a config file or a checkpoint's record
-            pick_place = PickPlaceConfig(**pick_place)
-        elif not isinstance(pick_place, PickPlaceConfig):
-            raise TypeError(f"pick_place must be a PickPlaceConfig (taichi_cloth.primitive) or a dict of its "
-                            f"fields, got {type(pick_place).__name__}")
+        pick_place = primitive_config(pick_place, PickPlaceConfig, "pick_place")
+        fling_config = primitive_config(fling_config, FlingConfig, "fling")
         self._episodes = _Episodes(batch, category, tasks, resolution, max_steps, reward, sim_config,
-                                   pick_place, arch, render_resolution, action_scale, observation_dtype)
+                                   pick_place, arch, render_resolution, action_scale, observation_dtype,
+                                   check_primitives(primitives), fling_config)
         self.render_mode = render_mode
         self._started = False
 
@@ -312,6 +383,16 @@ class _PublicViews:
     def pick_place(self) -> PickPlaceConfig:
         """The pick-and-place settings every step runs with (training checkpoints record them)."""
         return self._episodes.pick_place
+
+    @property
+    def fling(self) -> FlingConfig:
+        """The fling's settings (used where `primitives` holds "fling")."""
+        return self._episodes.fling_config
+
+    @property
+    def primitives(self) -> tuple[str, ...]:
+        """What a step can do, in the order of a OneOf action's index: ("place",), ("fling",) or both."""
+        return self._episodes.primitives
 
     @property
     def action_scale(self) -> str:
@@ -343,7 +424,8 @@ class _PublicViews:
 
     def frames(self, actions=None) -> np.ndarray:
         """(B, S, S, 3) RGB pictures of the current state at `render_resolution`, whatever the
-        render mode, with `actions` (B, 4) drawn as pick (dot) and place (arrow); default the last
+        render mode, with `actions` (B, 4) drawn as pick (dot) and place (arrow), or for a fling as
+        its two grasps (dots joined by a line), as the last step's primitive; default the last
         actions; a row with a NaN draws nothing."""
         if actions is not None and np.shape(actions) != (self._episodes.batch, 4):
             raise ValueError(f"actions must have shape ({self._episodes.batch}, 4), got {np.shape(actions)}")
@@ -355,6 +437,19 @@ class _PublicViews:
         step or frames afterwards is an error; a second close does nothing."""
         self._episodes.close()
         self.closed = True
+
+
+def primitive_config(config, kind: type, name: str):
+    """`config` as a `kind` (PickPlaceConfig or FlingConfig): None gives the defaults, a dict (from a
+    config file or a checkpoint's record) its fields."""
+    if config is None:
+        return kind()
+    if isinstance(config, dict):
+        return kind(**config)
+    if not isinstance(config, kind):
+        raise TypeError(f"{name} must be a {kind.__name__} (taichi_cloth.primitive) or a dict of its "
+                        f"fields, got {type(config).__name__}")
+    return config
 
 
 class ClothUnfoldEnv(_PublicViews, gym.Env):
@@ -370,6 +465,8 @@ class ClothUnfoldEnv(_PublicViews, gym.Env):
         sim_config: simulator settings; default those the tasks were made with.
         pick_place: the primitive's heights, speeds, slanted descent, settling cap and pause
             before the release (a PickPlaceConfig or a dict of its fields; default PickPlaceConfig()).
+        primitives: ("place",) (default), ("fling",) or ("place", "fling"): what a step does.
+        fling: the fling's heights, widths and speeds (a FlingConfig or a dict of its fields).
         render_mode: None or "rgb_array" (frames of `render_resolution` pixels with the action).
         arch: Taichi backend, used only if the program has not called ti.init itself.
         action_scale: "metres" (default: the Box is the workspace, +-workspace/2 m) or "unit"
@@ -383,9 +480,10 @@ class ClothUnfoldEnv(_PublicViews, gym.Env):
                  max_steps: int = 10, reward: str = "threshold", sim_config: SimConfig | None = None,
                  pick_place: PickPlaceConfig | dict | None = None, render_mode: str | None = None,
                  render_resolution: int = 256, arch: str = "cpu", action_scale: str = "metres",
-                 observation_dtype: str = "float32"):
+                 observation_dtype: str = "float32", primitives: tuple[str, ...] = ("place",),
+                 fling: FlingConfig | dict | None = None):
         self._setup(1, render_mode, category, tasks, resolution, max_steps, reward, sim_config,
-                    pick_place, render_resolution, arch, action_scale, observation_dtype)
+                    pick_place, render_resolution, arch, action_scale, observation_dtype, primitives, fling)
         self.observation_space = self._episodes.single_observation_space
         self.action_space = self._episodes.single_action_space
 
@@ -412,8 +510,10 @@ class ClothUnfoldEnv(_PublicViews, gym.Env):
         if self._episodes.ended[0]:
             raise RuntimeError(f"the episode has ended ({self._episodes.end_reason[0]}); call reset()")
         envs = np.ones(1, dtype=bool)
-        a = self._episodes.check_actions(np.asarray(action, dtype=np.float64)[None], envs)
-        result = self._episodes.act(a, envs)
+        if len(self._episodes.primitives) == 1:
+            action = np.asarray(action, dtype=np.float64)[None]
+        kinds, a = self._episodes.check_actions(action, envs)
+        result = self._episodes.act(kinds, a, envs)
         return (self._episodes.observation(0), float(result["reward"][0]),
                 bool(result["terminated"][0]), bool(result["truncated"][0]),
                 self._episodes.info(0, result))
@@ -442,7 +542,8 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
                  sim_config: SimConfig | None = None, pick_place: PickPlaceConfig | dict | None = None,
                  render_mode: str | None = None, render_resolution: int = 256, arch: str = "cpu",
                  action_scale: str = "metres", observation_dtype: str = "float32",
-                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+                 primitives: tuple[str, ...] = ("place",), fling: FlingConfig | dict | None = None):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         modes = (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
@@ -450,7 +551,8 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
             raise ValueError(f"autoreset_mode must be one of {[m.value for m in modes]}, got {autoreset_mode!r}")
         self.metadata = {**self.metadata, "autoreset_mode": AutoresetMode(autoreset_mode)}
         self._setup(int(num_envs), render_mode, category, tasks, resolution, max_steps, reward,
-                    sim_config, pick_place, render_resolution, arch, action_scale, observation_dtype)
+                    sim_config, pick_place, render_resolution, arch, action_scale, observation_dtype,
+                    primitives, fling)
         self.num_envs = int(num_envs)
         self.single_observation_space = self._episodes.single_observation_space
         self.single_action_space = self._episodes.single_action_space
@@ -510,10 +612,10 @@ class ClothUnfoldVectorEnv(_PublicViews, VectorEnv):
         autoreset = self.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
         resetting = self._episodes.ended & autoreset
         acting = ~self._episodes.ended
-        a = self._episodes.check_actions(actions, acting)
+        kinds, a = self._episodes.check_actions(actions, acting)
         if resetting.any():
             self._episodes.reset(resetting, self._draw_tasks(resetting))
-        result = self._episodes.act(np.where(acting[:, None], a, 0.0), acting)
+        result = self._episodes.act(kinds, np.where(acting[:, None], a, 0.0), acting)
         return (self._episodes.observations(), result["reward"], result["terminated"],
                 result["truncated"], self._infos(result, acting | resetting, ~acting))
 
