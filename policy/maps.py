@@ -1,5 +1,5 @@
 """The observation-aligned action space: R rotations x S scales of the top-down image, one
-pick-and-place per pixel of every view.
+pick-and-place (or fling) per pixel of every view.
 
 View (r, s) of an observation is the image turned by the angle phi_r = 2 pi r / R and zoomed out
 by scale_s (times the adaptive factor, which zooms in on a small crumpled cloth). Pixel (row, col)
@@ -8,6 +8,12 @@ further along the view's +x axis, that is a world distance of place_pixels * pix
 the world direction phi_r (counter-clockwise from +x). One function, `view_to_image`, maps view
 pixels to image pixels: the views are warped with it (through `affine_grid`) and actions are
 decoded with it, so the two cannot disagree.
+
+For the fling (`ActionMaps(..., primitive="fling")`, FlingBot's and Cloth Funnels' maps) pixel
+(row, col) of view (r, s) is the fling's centre: its two grasps lie `fling_pixels` view pixels
+either side of it along the view's x axis, and the R rotations span a half turn (a fling is the
+same turned by 180 degrees). A fling pixel is valid where both grasps are on cloth and inside the
+image.
 
     maps = ActionMaps(ActionMapConfig(), resolution=128)
     views = maps.views(obs)                # (B, R, S, C, H, W) images, (B, R, S, H, W) valid mask
@@ -33,6 +39,7 @@ class ActionMapConfig:
     place_pixels: float = 10.0            # place = pick + this many view pixels along view +x
     margin: int = 16                      # pick and place keep this many image pixels from the edge
     adaptive: bool = True                 # scales x min(1, 1.5 * cloth extent / image size)
+    fling_pixels: float = 16.0            # a fling's grasps = its pixel -+ this many view pixels along view +x
 
     def __post_init__(self):
         if int(self.rotations) != self.rotations or self.rotations < 1:
@@ -41,6 +48,8 @@ class ActionMapConfig:
             raise ValueError(f"scales must be positive numbers, got {self.scales!r}")
         if not self.place_pixels > 0 or self.margin < 0:
             raise ValueError(f"need place_pixels > 0 and margin >= 0, got {self.place_pixels}, {self.margin}")
+        if not self.fling_pixels > 0:
+            raise ValueError(f"need fling_pixels > 0, got {self.fling_pixels}")
         object.__setattr__(self, "scales", tuple(float(s) for s in self.scales))
 
 
@@ -61,12 +70,18 @@ class Views:
         return Views(self.images[k], self.valid[k], self.theta[k])
 
 
+PRIMITIVES = ("place", "fling")
+
+
 class ActionMaps:
-    """Builds the views of observations (on any device) and decodes flat action indices."""
+    """Builds the views of observations (on any device) and decodes flat action indices, of the
+    pick-and-place or of the fling (`primitive`)."""
 
     def __init__(self, config: ActionMapConfig = ActionMapConfig(), resolution: int = 128,
-                 workspace: float = WORKSPACE):
-        self.config, self.resolution = config, int(resolution)
+                 workspace: float = WORKSPACE, primitive: str = "place"):
+        if primitive not in PRIMITIVES:
+            raise ValueError(f"primitive must be one of {PRIMITIVES}, got {primitive!r}")
+        self.config, self.resolution, self.primitive = config, int(resolution), primitive
         if 2 * config.margin >= self.resolution:
             raise ValueError(f"margin {config.margin} leaves no pixel of a {resolution}-pixel image")
         self.camera = Camera(self.resolution, workspace)
@@ -75,8 +90,17 @@ class ActionMaps:
 
     # ------------------------------------------------------------------ geometry
     def angles(self) -> torch.Tensor:
-        """(R,) world angle of the place direction of each rotation, radians counter-clockwise."""
-        return torch.arange(self.config.rotations, dtype=torch.float64) * (2 * math.pi / self.config.rotations)
+        """(R,) world angle of each rotation's view x axis (the place direction, or the line from a
+        fling's first grasp to its second), radians counter-clockwise: a full turn, a half for the fling."""
+        turn = 2 * math.pi if self.primitive == "place" else math.pi
+        return torch.arange(self.config.rotations, dtype=torch.float64) * (turn / self.config.rotations)
+
+    def offsets(self) -> tuple[float, float]:
+        """View pixels along view +x from an action's pixel to its two points: pick and place, or
+        the fling's two grasps."""
+        if self.primitive == "place":
+            return 0.0, self.config.place_pixels
+        return -self.config.fling_pixels, self.config.fling_pixels
 
     def adaptive_factor(self, mask: torch.Tensor) -> torch.Tensor:
         """(B,) min(1, 1.5 * cloth extent / image size): a small cloth is seen bigger."""
@@ -126,6 +150,10 @@ class ActionMaps:
         theta = self.view_matrices(self.adaptive_factor(mask))
         B, R, S = theta.shape[:3]
         view_images, on_cloth = self._warp(images, mask, theta.reshape(B * R * S, 2, 3), R * S)
+        if self.primitive == "fling":  # both grasps on cloth
+            on_cloth = torch.ones_like(on_cloth)
+            for offset in self.offsets():
+                on_cloth &= self._warp_mask(mask, self._shifted(theta, offset).reshape(B * R * S, 2, 3), R * S)
         H, W = images.shape[2:]
         return Views(view_images.reshape(B, R, S, -1, H, W), on_cloth.reshape(B, R, S, H, W) & self._inside(theta),
                      theta)
@@ -146,8 +174,20 @@ class ActionMaps:
                              f"(B, {self.resolution}, {self.resolution}), got {tuple(images.shape)} "
                              f"and {tuple(mask.shape)}")
 
+    def _shifted(self, theta: torch.Tensor, pixels: float) -> torch.Tensor:
+        """The view maps moved `pixels` view pixels along view +x: pixel (row, col) of the result
+        is pixel (row, col + pixels) of the original."""
+        shifted = theta.clone()
+        shifted[..., 2] = theta[..., 2] + theta[..., 0] * (2 * pixels / self.resolution)
+        return shifted
+
+    def _warp_mask(self, mask: torch.Tensor, theta: torch.Tensor, per_image: int) -> torch.Tensor:
+        """The cloth mask (B, H, W) sampled through theta, nearest: (B * per_image, H, W) bool."""
+        return self._warp(mask[:, None].float(), None, theta, per_image, mode="nearest")[0][:, 0] > 0.5
+
     @staticmethod
-    def _warp(images: torch.Tensor, mask: torch.Tensor | None, theta: torch.Tensor, per_image: int):
+    def _warp(images: torch.Tensor, mask: torch.Tensor | None, theta: torch.Tensor, per_image: int,
+              mode: str = "bilinear"):
         """Sample `per_image` views of every image through theta (B * per_image, 2, 3): bilinear
         for the images, nearest for the mask (a view pixel is on cloth or not)."""
         B, C, H, W = images.shape
@@ -155,18 +195,18 @@ class ActionMaps:
         def warp(x, mode):
             x = x[:, None].expand(B, per_image, *x.shape[1:]).reshape(B * per_image, *x.shape[1:])
             return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
-        views = warp(images, "bilinear")
+        views = warp(images, mode)
         on_cloth = None if mask is None else warp(mask[:, None].to(images.dtype), "nearest")[:, 0] > 0.5
         return views, on_cloth
 
     def _inside(self, theta: torch.Tensor) -> torch.Tensor:
-        """(B, R, S, H, W): pick and place both land `margin` pixels inside the image."""
+        """(B, R, S, H, W): both points of the action land `margin` pixels inside the image."""
         n, m = self.resolution, self.config.margin
         rows = torch.arange(n, device=theta.device)[:, None].expand(n, n)
         cols = torch.arange(n, device=theta.device)[None, :].expand(n, n)
         t = theta[:, :, :, None, None]
         ok = torch.ones(theta.shape[:3] + (n, n), dtype=torch.bool, device=theta.device)
-        for offset in (0.0, self.config.place_pixels):
+        for offset in self.offsets():
             r, c = self.view_to_image(t, rows, cols + offset)
             # within [m - 0.5, n - 0.5 - m]: at least m whole pixels from each edge
             ok &= (r >= m - 0.5) & (r <= n - 0.5 - m) & (c >= m - 0.5) & (c <= n - 0.5 - m)
@@ -182,7 +222,8 @@ class ActionMaps:
         return index // (S * H * W), index // (H * W) % S, index // W % H, index % W
 
     def decode(self, index: torch.Tensor, views: Views) -> np.ndarray:
-        """Flat action indices (B,) of `views` -> (B, 4) world pick x, y and place x, y, metres.
+        """Flat action indices (B,) of `views` -> (B, 4) world pick x, y and place x, y (or the
+        fling's two grasps), metres.
 
         An index that is not a valid action of its observation raises ValueError."""
         index = torch.as_tensor(index, device=views.valid.device).long().reshape(-1)
@@ -196,10 +237,9 @@ class ActionMaps:
             raise ValueError(f"action index {int(index[k])} of observation {k} is not a valid action "
                              "(off the cloth or too near the edge); sample from the valid mask")
         theta = views.theta[b, r, s]
-        pick = self.view_to_image(theta, row, col)
-        place = self.view_to_image(theta, row, col + self.config.place_pixels)
         out = np.empty((len(index), 4))
-        for k, (image_row, image_col) in enumerate((pick, place)):
+        for k, offset in enumerate(self.offsets()):
+            image_row, image_col = self.view_to_image(theta, row, col + offset)
             x, y = self.camera.pixel_to_world(image_row.cpu().numpy(), image_col.cpu().numpy())
             out[:, 2 * k], out[:, 2 * k + 1] = x, y
         return out
@@ -225,10 +265,12 @@ def make_spatial_env(maps: ActionMapConfig = ActionMapConfig(), **kwargs) -> "Sp
 
 
 class SpatialActions(gym.Wrapper):
-    """ClothUnfold-v0 with one Discrete(R*S*H*W) action per view pixel and the valid mask in the
-    observation (`action_mask`, int8), for masked-action RL libraries (sb3-contrib's MaskablePPO
-    takes `obs["action_mask"]`). Registered as ClothUnfoldSpatial-v0 on import of `taichi_cloth`;
-    `info["action_metres"]` is the pick-and-place an action index stood for."""
+    """ClothUnfold-v0 with one Discrete action per view pixel of each of its primitives (the
+    pick-and-place maps, then the fling's, in the order of `env.primitives`: R*S*H*W actions each)
+    and the valid mask in the observation (`action_mask`, int8), for masked-action RL libraries
+    (sb3-contrib's MaskablePPO takes `obs["action_mask"]`). Registered as ClothUnfoldSpatial-v0 on
+    import of `taichi_cloth`; `info["action_metres"]` is the action an index stood for, and
+    `info["primitive"]` its primitive."""
 
     def __init__(self, env: gym.Env, config: ActionMapConfig = ActionMapConfig()):
         if env.unwrapped.action_scale != "metres":
@@ -236,16 +278,21 @@ class SpatialActions(gym.Wrapper):
                              "env with action_scale='metres' (the default)")
         super().__init__(env)
         resolution = env.observation_space["rgb"].shape[0]
-        self.maps = ActionMaps(config, resolution, env.unwrapped.workspace)
-        self.action_space = gym.spaces.Discrete(self.maps.n_actions)
+        self.primitives = env.unwrapped.primitives
+        self.maps_of = {name: ActionMaps(config, resolution, env.unwrapped.workspace, name) for name in self.primitives}
+        self.maps = self.maps_of[self.primitives[0]]
+        self.per_primitive = self.maps.n_actions
+        n = self.per_primitive * len(self.primitives)
+        self.action_space = gym.spaces.Discrete(n)
         self.observation_space = gym.spaces.Dict({
             **env.observation_space.spaces,
-            "action_mask": gym.spaces.MultiBinary(self.maps.n_actions)})
+            "action_mask": gym.spaces.MultiBinary(n)})
         self._views = None
 
     def _observe(self, obs: dict) -> dict:
-        self._views = self.maps.views(*observation_tensors(obs))
-        return {**obs, "action_mask": self._views.flat_valid[0].numpy().astype(np.int8)}
+        images, mask = observation_tensors(obs)
+        self._views = [self.maps_of[name].views(images, mask) for name in self.primitives]
+        return {**obs, "action_mask": self.action_masks().astype(np.int8)}
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -256,16 +303,19 @@ class SpatialActions(gym.Wrapper):
         sb3-contrib's MaskablePPO looks for them."""
         if self._views is None:
             raise RuntimeError("call reset() before action_masks()")
-        return self._views.flat_valid[0].numpy().copy()
+        return np.concatenate([views.flat_valid[0].numpy() for views in self._views])
 
     def step(self, action):
         if self._views is None:
             raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action) and not (isinstance(action, (int, np.integer))
-                                                           and 0 <= action < self.maps.n_actions):
-            raise ValueError(f"action must be an integer in [0, {self.maps.n_actions}), got {action!r}")
-        world = self.maps.decode(torch.tensor([int(action)]), self._views)[0]
-        obs, reward, terminated, truncated, info = self.env.step(world.astype(np.float32))
+        n = self.action_space.n
+        if isinstance(action, (bool, np.bool_)) or not (self.action_space.contains(action) or (
+                isinstance(action, (int, np.integer)) and 0 <= action < n)):
+            raise ValueError(f"action must be an integer in [0, {n}), got {action!r}")
+        k, index = divmod(int(action), self.per_primitive)
+        name = self.primitives[k]
+        world = self.maps_of[name].decode(torch.tensor([index]), self._views[k])[0].astype(np.float32)
+        obs, reward, terminated, truncated, info = self.env.step(world if len(self.primitives) == 1 else (k, world))
         obs = self._observe(obs)
         if not (terminated or truncated) and not obs["action_mask"].any():
             terminated, info["end_reason"] = True, "no_valid_pick"

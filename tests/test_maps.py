@@ -10,7 +10,8 @@ from policy.maps import ActionMapConfig, ActionMaps, SpatialActions, observation
 from taichi_cloth.sim import SimConfig
 
 RES = 64
-CONFIG = ActionMapConfig(rotations=8, scales=(1.0, 2.0, 3.0), place_pixels=5, margin=4, adaptive=False)
+CONFIG = ActionMapConfig(rotations=8, scales=(1.0, 2.0, 3.0), place_pixels=5, margin=4, adaptive=False,
+                         fling_pixels=4)
 
 
 def one_hot(row, col, res=RES):
@@ -58,6 +59,49 @@ def test_rotation_direction_and_place_distance_are_pinned():
             assert distance == pytest.approx(CONFIG.place_pixels * maps.camera.pixel_size * scale, rel=1e-9)
     # rotation 2 of 8 is a quarter turn counter-clockwise: the place is straight up (+y) the table
     assert 2 * math.pi * 2 / CONFIG.rotations == pytest.approx(math.pi / 2)
+
+
+def test_fling_grasps_are_pinned():
+    """A fling pixel's two grasps lie fling_pixels view pixels either side of it, on a line turned
+    pi r / R: the R rotations span a half turn."""
+    maps = ActionMaps(CONFIG, RES, primitive="fling")
+    views = maps.views(torch.zeros(1, 4, RES, RES), full_mask())
+    centre = RES // 2
+    checked = 0
+    for r in range(CONFIG.rotations):
+        for s, scale in enumerate(CONFIG.scales):
+            index = ((r * len(CONFIG.scales) + s) * RES + centre) * RES + centre
+            if not views.valid[0, r, s, centre, centre]:
+                continue
+            x1, y1, x2, y2 = maps.decode(torch.tensor([index]), views)[0]
+            angle = math.atan2(y2 - y1, x2 - x1) % (2 * math.pi)
+            assert angle == pytest.approx(math.pi * r / CONFIG.rotations, abs=1e-9)
+            width = math.hypot(x2 - x1, y2 - y1)
+            assert width == pytest.approx(2 * CONFIG.fling_pixels * maps.camera.pixel_size * scale, rel=1e-9)
+            row, col = maps.view_to_image(views.theta[0, r, s], torch.tensor(centre), torch.tensor(centre))
+            middle = maps.camera.pixel_to_world(float(row), float(col))  # the grasps straddle their pixel
+            np.testing.assert_allclose([(x1 + x2) / 2, (y1 + y2) / 2], middle, atol=1e-12)
+            checked += 1
+    assert checked >= CONFIG.rotations
+
+
+def test_fling_is_valid_where_both_grasps_are_on_cloth():
+    maps = ActionMaps(CONFIG, RES, primitive="fling")
+    mask = torch.zeros(1, RES, RES, dtype=torch.bool)
+    mask[0, 14:50, 20:44] = True
+    views = maps.views(torch.zeros(1, 4, RES, RES), mask)
+    indices = torch.nonzero(views.valid[0].flatten())[:, 0]
+    assert len(indices) > 0
+    world = maps.decode(indices, _repeat(views, len(indices)))
+    for k in (0, 2):
+        rows, cols = maps.camera.world_to_pixel(world[:, k], world[:, k + 1])
+        assert mask[0, np.rint(rows).astype(int), np.rint(cols).astype(int)].all()  # both grasps on cloth
+    centre_on_cloth = ActionMaps(CONFIG, RES).views(torch.zeros(1, 4, RES, RES), mask).valid[0]
+    assert (centre_on_cloth & ~views.valid[0]).any(), "a centre on cloth with a grasp off it is no fling"
+    with pytest.raises(ValueError, match="primitive must be one of"):
+        ActionMaps(CONFIG, RES, primitive="throw")
+    with pytest.raises(ValueError, match="fling_pixels"):
+        ActionMapConfig(fling_pixels=0)
 
 
 def test_quarter_turn_view_is_the_image_rotated():
@@ -162,6 +206,34 @@ def test_spatial_wrapper(tmp_path):
     with pytest.raises(ValueError, match="action_scale='metres'"):  # its actions are indices, not unit boxes
         gym.make("ClothUnfoldSpatial-v0", category="towel", tasks=str(path), resolution=RES, maps=CONFIG,
                  action_scale="unit")
+
+
+def test_spatial_wrapper_with_both_primitives(tmp_path):
+    """Place maps, then fling maps: an index in the second half flings its two decoded grasps."""
+    from taichi_cloth.garments import make_garment
+    from taichi_cloth.tasks import generate_tasks
+    import taichi_cloth  # noqa: F401
+
+    path = tmp_path / "towel.npz"
+    generate_tasks(make_garment("towel", seed=0, spacing=0.05), n=1, seed=0, batch=1).save(path)
+    env = gym.make("ClothUnfoldSpatial-v0", category="towel", tasks=str(path), resolution=RES, maps=CONFIG,
+                   primitives=("place", "fling"))
+    obs, info = env.reset(seed=0)
+    wrapper = env.get_wrapper_attr("maps_of")
+    per = wrapper["place"].n_actions
+    assert env.action_space.n == 2 * per and obs["action_mask"].shape == (2 * per,)
+    images, mask = observation_tensors(obs)
+    for k, name in enumerate(("place", "fling")):
+        np.testing.assert_array_equal(obs["action_mask"][k * per:(k + 1) * per],
+                                      wrapper[name].views(images, mask).flat_valid[0].numpy())
+    fling_views = wrapper["fling"].views(images, mask)
+    index = int(np.flatnonzero(fling_views.flat_valid[0].numpy())[0])
+    expected = wrapper["fling"].decode(torch.tensor([index]), fling_views)[0]
+    obs, reward, terminated, truncated, info = env.step(per + index)
+    assert info["primitive"] == "fling"
+    np.testing.assert_allclose(info["action_metres"], expected, rtol=1e-6)
+    with pytest.raises(ValueError, match="must be an integer"):
+        env.step(2 * per)
 
 
 def test_single_views_match_the_full_set():
