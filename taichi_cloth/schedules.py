@@ -5,7 +5,6 @@ each stage's name that runs `ClothSim`'s `ti.func` of that name over what the st
 (particles, constraints in colour order, or contact pairs). Adding a stage is adding its name to
 the list, its `ti.func` to ClothSim and its loop to both schedules here.
 """
-import numpy as np
 import taichi as ti
 
 
@@ -21,27 +20,23 @@ class PerCloth:
     cloths, one per thread; each cloth runs the stages one after another, each a serial loop over
     its particles or constraints (Gauss-Seidel). Each stage method takes (cloth b, dt, substep time t).
 
-    With adaptive substeps each cloth takes its own count (`ClothSim.frame_substeps`), in two or
-    three launches: one counts, one runs the cloths that take `substeps` exactly as the fixed frame
-    does (the count and dt constants: bit for bit the fixed build's frame), and one, if any cloth
-    needs more, runs those. A loop whose count is read at run time compiles to slower code: as one
-    kernel the whole frame took 1.2-1.4 times as long, even at the same count."""
+    With adaptive substeps each cloth counts its own substeps (`ClothSim.frame_substeps`) and, in
+    the same launch, runs them along one of two compiled paths: a cloth that takes `substeps` runs
+    exactly the fixed frame's code (the count and dt constants: bit for bit the fixed build's
+    frame), one that needs more runs a loop whose count is read at run time (slower code: as the
+    only path it made the whole frame 1.2-1.4 times as long, even at the same count). One launch
+    lets a fast cloth and a slow one run side by side on two cores; as separate launches for the two
+    paths they ran one after the other."""
 
     def __init__(self, sim, stages: tuple[str, ...]):
         check_stages(self, stages)
         self.sim, self.stages = sim, stages
-        self.counts = np.zeros(sim.batch, np.int32)  # adaptive substeps: each cloth's this frame
 
     def frame(self, stats, targets):
-        if not self.sim.adaptive:
+        if self.sim.adaptive:
+            self.adaptive_frame(stats, targets)
+        else:
             self.fixed_frame(stats, targets)
-            return
-        self.begin_adaptive_frame(targets, self.counts)
-        faster = (self.counts != self.sim.config.substeps) & (self.sim.uploaded_active != 0)
-        if not faster.all():
-            self.adaptive_base_frame(stats)
-        if faster.any():
-            self.adaptive_faster_frame(stats)
 
     # Taichi runs a parallel loop of a few iterations on one thread, so each loop spans (cloth,
     # particle) pairs and the pair (b, 0) simulates cloth b: B cloths use B cores.
@@ -56,39 +51,22 @@ class PerCloth:
                 sim.end_frame(b, stats)
 
     @ti.kernel
-    def begin_adaptive_frame(self, targets: ti.types.ndarray(), counts: ti.types.ndarray()):
-        """Adaptive substeps: the frame starts, and each stepping cloth counts its substeps."""
-        sim = self.sim
-        for b, first in ti.ndrange(sim.batch, sim.n_particles):
-            if first == 0:
-                sim.begin_frame(b, targets)
-                counts[b] = 0
-                if sim.active[b]:
-                    counts[b] = sim.frame_substeps(b)
-
-    @ti.kernel
-    def adaptive_base_frame(self, stats: ti.types.ndarray()):
-        """Adaptive substeps, the rest of the frame for the cloths that take `substeps` and those
-        not stepping: the fixed frame's substeps."""
+    def adaptive_frame(self, stats: ti.types.ndarray(), targets: ti.types.ndarray()):
+        """Adaptive substeps: each stepping cloth counts its substeps and takes them, the fixed
+        frame's code at `substeps`, the run-time count's above."""
         sim = self.sim
         base = sim.config.substeps
         for b, first in ti.ndrange(sim.batch, sim.n_particles):
-            if first == 0:  # (each test reads the fields: a local holding the count was slower)
-                if sim.active[b] and sim.substep_count[b] == base:
-                    self.substeps(b, base, sim.config.dt)
-                if not (sim.active[b] and sim.substep_count[b] != base):
-                    sim.end_frame(b, stats)
-
-    @ti.kernel
-    def adaptive_faster_frame(self, stats: ti.types.ndarray()):
-        """Adaptive substeps, the rest of the frame for the cloths that take more, each its own count."""
-        sim = self.sim
-        for b, first in ti.ndrange(sim.batch, sim.n_particles):
             if first == 0:
-                if sim.active[b] and sim.substep_count[b] != sim.config.substeps:
-                    n = sim.substep_count[b]
-                    self.substeps(b, n, sim.config.frame_dt / n)
-                    sim.end_frame(b, stats)
+                sim.begin_frame(b, targets)
+                if sim.active[b]:
+                    sim.frame_substeps(b)
+                    if sim.substep_count[b] == base:
+                        self.substeps(b, base, sim.config.dt)
+                    else:
+                        n = sim.substep_count[b]
+                        self.substeps(b, n, sim.config.frame_dt / n)
+                sim.end_frame(b, stats)
 
     @ti.func
     def substeps(self, b, n, dt):
