@@ -94,6 +94,19 @@ def gripper_path(start: np.ndarray, place_xy: np.ndarray, config: PickPlaceConfi
     return np.concatenate(legs)
 
 
+def table_points(batch: int, **named) -> list[np.ndarray]:
+    """Each of the named arrays as float64, checked to be (batch, 2) finite table points."""
+    out = []
+    for name, points in named.items():
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape != (batch, 2):
+            raise ValueError(f"{name} must have shape ({batch}, 2), got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError(f"{name} contain NaN or inf")
+        out.append(points)
+    return out
+
+
 def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
                    config: PickPlaceConfig = PickPlaceConfig(), envs: np.ndarray | None = None) -> dict:
     """Run one pick-and-place in every cloth of `sim`: picks and places are (B, 2) table points, m.
@@ -103,12 +116,7 @@ def pick_and_place(sim: ClothSim, picks: np.ndarray, places: np.ndarray,
     no cloth leaves that cloth untouched and unstepped (grasped=False, 0 frames, settled=False).
     """
     B = sim.batch
-    picks, places = np.asarray(picks, dtype=np.float64), np.asarray(places, dtype=np.float64)
-    for name, points in (("picks", picks), ("places", places)):
-        if points.shape != (B, 2):
-            raise ValueError(f"{name} must have shape ({B}, 2), got {points.shape}")
-        if not np.isfinite(points).all():
-            raise ValueError(f"{name} contain NaN or inf")
+    picks, places = table_points(B, picks=picks, places=places)
     config.check_fits(sim.config)
     envs = sim.env_mask(envs)
     g = config.gripper
@@ -255,12 +263,7 @@ def fling(sim: ClothSim, picks_a: np.ndarray, picks_b: np.ndarray, config: Fling
     is left untouched and unstepped (grasped=False, 0 frames).
     """
     B = sim.batch
-    picks_a, picks_b = np.asarray(picks_a, dtype=np.float64), np.asarray(picks_b, dtype=np.float64)
-    for name, points in (("picks_a", picks_a), ("picks_b", picks_b)):
-        if points.shape != (B, 2):
-            raise ValueError(f"{name} must have shape ({B}, 2), got {points.shape}")
-        if not np.isfinite(points).all():
-            raise ValueError(f"{name} contain NaN or inf")
+    picks_a, picks_b = table_points(B, picks_a=picks_a, picks_b=picks_b)
     config.check_fits(sim.config)
     envs = sim.env_mask(envs)
     a_right = (picks_a[:, 0] > picks_b[:, 0]) | ((picks_a[:, 0] == picks_b[:, 0]) & (picks_a[:, 1] >= picks_b[:, 1]))
