@@ -7,10 +7,10 @@ Each task's pile is flung once with the default `FlingConfig`, grasped at the tw
 along its longest horizontal axis (a hand-written choice, not a policy). One JSON object per
 category: coverage before and after, the frames simulated, the width pulled to, the wall time of
 one fling of one cloth alone and of all `--tasks` side by side in one batched ClothSim (which must
-give the same positions, bit for bit: `mismatches`). `--crossings K`: on the first K tasks, also
-the particles that passed through a triangle of the cloth (`mesh.layer_crossings`), every
-substep, in the fling and in a pick-and-place of the same pile (from the first end 0.2 m further
-out along the axis), per substep.
+give the same positions, bit for bit: `mismatches`), each after a first run that compiles.
+`--crossings K`: on the first K tasks, also the particles that passed through a triangle of the
+cloth (`mesh.layer_crossings`), every substep, in the fling and in a pick-and-place of the same
+pile (from the first end 0.2 m further out along the axis), per substep.
 """
 import argparse
 import importlib.util
@@ -81,6 +81,8 @@ def measure(category: str, n: int, n_crossings: int) -> dict:
         final.append(alone.positions()[0])
 
     sim = ClothSim(g, n, tasks.sim_config)
+    sim.reset(x0)
+    fling(sim, picks_a, picks_b)  # compiles
     sim.reset(x0)
     before = renderer.coverage(sim.x, area)
     start = time.perf_counter()
