@@ -1,5 +1,6 @@
-"""taichi-cloth: garments, XPBD cloth simulation, rendering, the pick-and-place primitive and the
-ClothUnfold-v0 and ClothUnfoldSpatial-v0 Gymnasium environments (both registered on import), in Taichi.
+"""taichi-cloth: garments, XPBD cloth simulation, rendering, the pick-and-place and fling
+primitives and the ClothUnfold-v0 and ClothUnfoldSpatial-v0 Gymnasium environments (both
+registered on import), in Taichi.
 
 Nothing here calls `ti.init`: entry points do (`taichi_cloth.sim.init_taichi`); an environment
 initialises Taichi on the CPU if the program has not done so itself.
@@ -7,7 +8,7 @@ initialises Taichi on the CPU if the program has not done so itself.
 import gymnasium
 
 from .garments import CATEGORIES, Garment, load_obj, make_garment, make_square, save_obj
-from .primitive import PickPlaceConfig, pick_and_place
+from .primitive import FlingConfig, PickPlaceConfig, fling, pick_and_place
 from .sim import ClothSim, ClothSimError, SimConfig, init_taichi
 from .tasks import TaskSet, generate_tasks, load_tasks
 
@@ -18,5 +19,6 @@ if "ClothUnfoldSpatial-v0" not in gymnasium.registry:  # a string entry point: t
     gymnasium.register(id="ClothUnfoldSpatial-v0", entry_point="policy.maps:make_spatial_env")
 
 __all__ = ["CATEGORIES", "Garment", "load_obj", "make_garment", "make_square", "save_obj",
-           "PickPlaceConfig", "pick_and_place", "ClothSim", "ClothSimError", "SimConfig", "init_taichi",
+           "FlingConfig", "PickPlaceConfig", "fling", "pick_and_place", "ClothSim", "ClothSimError", "SimConfig",
+           "init_taichi",
            "TaskSet", "generate_tasks", "load_tasks"]
