@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from taichi_cloth.env import DEPTH_UNIT_UINT8, ClothUnfoldEnv
+from taichi_cloth.env import DEPTH_UNIT_UINT8, PRIMITIVES, ClothUnfoldEnv
 from taichi_cloth.render import WORKSPACE, Camera
 
 
@@ -68,9 +68,6 @@ class Views:
         """The views of the observations where `keep` (B,) is true."""
         k = torch.as_tensor(keep, device=self.valid.device)
         return Views(self.images[k], self.valid[k], self.theta[k])
-
-
-PRIMITIVES = ("place", "fling")
 
 
 class ActionMaps:
@@ -149,12 +146,14 @@ class ActionMaps:
         mask = mask.bool()
         theta = self.view_matrices(self.adaptive_factor(mask))
         B, R, S = theta.shape[:3]
-        view_images, on_cloth = self._warp(images, mask, theta.reshape(B * R * S, 2, 3), R * S)
-        if self.primitive == "fling":  # both grasps on cloth
-            on_cloth = torch.ones_like(on_cloth)
-            for offset in self.offsets():
-                on_cloth &= self._warp_mask(mask, self._shifted(theta, offset).reshape(B * R * S, 2, 3), R * S)
         H, W = images.shape[2:]
+        flat = theta.reshape(B * R * S, 2, 3)
+        grid = self._grid(flat, images)
+        view_images = self._sample(images, grid, R * S, "bilinear")
+        on_cloth = torch.ones(B * R * S, H, W, dtype=torch.bool, device=images.device)
+        for offset in self.on_cloth_offsets():  # nearest: a view pixel is on cloth or not
+            at = grid if offset == 0 else self._grid(self._shifted(flat, offset), images)
+            on_cloth &= self._sample(mask[:, None].to(images.dtype), at, R * S, "nearest")[:, 0] > 0.5
         return Views(view_images.reshape(B, R, S, -1, H, W), on_cloth.reshape(B, R, S, H, W) & self._inside(theta),
                      theta)
 
@@ -165,7 +164,11 @@ class ActionMaps:
         self._check(images, mask)
         theta = self.view_matrices(self.adaptive_factor(mask.bool()))
         b = torch.arange(len(images), device=images.device)
-        return self._warp(images, None, theta[b, rotation.long(), scale_index.long()], 1)[0]
+        return self._sample(images, self._grid(theta[b, rotation.long(), scale_index.long()], images), 1, "bilinear")
+
+    def on_cloth_offsets(self) -> tuple[float, ...]:
+        """The points of `offsets` that must lie on cloth: the pick, or both of a fling's grasps."""
+        return self.offsets()[:1] if self.primitive == "place" else self.offsets()
 
     def _check(self, images: torch.Tensor, mask: torch.Tensor) -> None:
         B, C, H, W = images.shape
@@ -181,23 +184,18 @@ class ActionMaps:
         shifted[..., 2] = theta[..., 2] + theta[..., 0] * (2 * pixels / self.resolution)
         return shifted
 
-    def _warp_mask(self, mask: torch.Tensor, theta: torch.Tensor, per_image: int) -> torch.Tensor:
-        """The cloth mask (B, H, W) sampled through theta, nearest: (B * per_image, H, W) bool."""
-        return self._warp(mask[:, None].float(), None, theta, per_image, mode="nearest")[0][:, 0] > 0.5
+    @staticmethod
+    def _grid(theta: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+        """The sampling grid of the views theta (V, 2, 3) of images (B, C, H, W), V = B * views each."""
+        B, C, H, W = images.shape
+        return F.affine_grid(theta.to(images.dtype), (len(theta), C, H, W), align_corners=False)
 
     @staticmethod
-    def _warp(images: torch.Tensor, mask: torch.Tensor | None, theta: torch.Tensor, per_image: int,
-              mode: str = "bilinear"):
-        """Sample `per_image` views of every image through theta (B * per_image, 2, 3): bilinear
-        for the images, nearest for the mask (a view pixel is on cloth or not)."""
-        B, C, H, W = images.shape
-        grid = F.affine_grid(theta.to(images.dtype), (B * per_image, C, H, W), align_corners=False)
-        def warp(x, mode):
-            x = x[:, None].expand(B, per_image, *x.shape[1:]).reshape(B * per_image, *x.shape[1:])
-            return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
-        views = warp(images, mode)
-        on_cloth = None if mask is None else warp(mask[:, None].to(images.dtype), "nearest")[:, 0] > 0.5
-        return views, on_cloth
+    def _sample(x: torch.Tensor, grid: torch.Tensor, per_image: int, mode: str) -> torch.Tensor:
+        """`per_image` views of each image of x (B, C, H, W) through grid: (B * per_image, C, H, W)."""
+        B = x.shape[0]
+        x = x[:, None].expand(B, per_image, *x.shape[1:]).reshape(B * per_image, *x.shape[1:])
+        return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
 
     def _inside(self, theta: torch.Tensor) -> torch.Tensor:
         """(B, R, S, H, W): both points of the action land `margin` pixels inside the image."""

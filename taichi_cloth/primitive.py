@@ -14,6 +14,16 @@ from .cli import param
 from .sim import ClothSim, SimConfig
 
 
+def check_length(label: str, value) -> None:
+    if isinstance(value, bool) or not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"{label} must be a finite length >= 0 m, got {value!r}")
+
+
+def check_frames(label: str, value) -> None:
+    if isinstance(value, bool) or not (isinstance(value, (int, np.integer)) and value >= 0):
+        raise ValueError(f"{label} must be an integer >= 0, got {value!r}")
+
+
 @dataclass(frozen=True)
 class PickPlaceConfig:
     """Heights and speeds of the primitive (the gripper eases in and out of every segment).
@@ -39,13 +49,10 @@ class PickPlaceConfig:
                              f"{self.lift_height}")
         if not (self.lift_speed > 0 and self.move_speed > 0):
             raise ValueError(f"speeds must be > 0, got lift {self.lift_speed}, move {self.move_speed}")
-        if isinstance(self.lay_distance, bool) or not (np.isfinite(self.lay_distance) and self.lay_distance >= 0):
-            raise ValueError(f"lay_distance must be a finite length >= 0 m, got {self.lay_distance}")
+        check_length("lay_distance", self.lay_distance)
         if self.max_settle_frames < 0:
             raise ValueError(f"max_settle_frames must be >= 0, got {self.max_settle_frames}")
-        if isinstance(self.hold_frames, bool) or not (isinstance(self.hold_frames, (int, np.integer))
-                                                      and self.hold_frames >= 0):
-            raise ValueError(f"hold_frames must be an integer >= 0, got {self.hold_frames!r}")
+        check_frames("hold_frames", self.hold_frames)
 
     def check_fits(self, sim_config: SimConfig) -> None:
         """The gripper holds particles up to one thickness below itself: opening lower than that
@@ -184,9 +191,7 @@ class FlingConfig:
             if isinstance(value, bool) or not (np.isfinite(value) and value > 0):
                 raise ValueError(f"FlingConfig.{name} must be a finite number > 0, got {value!r}")
         for name in ("back_distance", "clearance"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"FlingConfig.{name} must be a finite length >= 0 m, got {value!r}")
+            check_length(f"FlingConfig.{name}", getattr(self, name))
         if not 0 < self.taut_fraction <= 1:
             raise ValueError(f"FlingConfig.taut_fraction must be in (0, 1], got {self.taut_fraction!r}")
         if not (0 <= self.release_height < self.min_fling_height <= self.lift_height <= self.max_fling_height
@@ -195,9 +200,7 @@ class FlingConfig:
                              f"max_fling_height (finite), got {self.release_height}, {self.min_fling_height}, "
                              f"{self.lift_height}, {self.max_fling_height}")
         for name in ("max_hang_frames", "max_settle_frames"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, (int, np.integer)) and value >= 0):
-                raise ValueError(f"FlingConfig.{name} must be an integer >= 0, got {value!r}")
+            check_frames(f"FlingConfig.{name}", getattr(self, name))
 
     def check_fits(self, sim_config: SimConfig) -> None:
         if sim_config.max_grippers < 2:
@@ -282,6 +285,7 @@ def fling(sim: ClothSim, picks_a: np.ndarray, picks_b: np.ndarray, config: Fling
     frame_dt = sim.config.frame_dt
     start = sim.gripper_positions()[:, :2].astype(np.float64)
     paths = [fling_setup_path(start[b], width[b], config, frame_dt) if grasped[b] else None for b in range(B)]
+    path_frames = np.array([0 if p is None else len(p) for p in paths])
     phase = np.where(grasped, SETUP, DONE)
     cursor = np.zeros(B, dtype=np.int64)     # the next frame of the cloth's path
     waited = np.zeros(B, dtype=np.int64)     # frames hung or settled in the present phase
@@ -299,7 +303,7 @@ def fling(sim: ClothSim, picks_a: np.ndarray, picks_b: np.ndarray, config: Fling
         sim.step(active=active)
         frames += active
         slow = sim.settled()
-        at_end = moving & np.array([p is not None and cursor[b] == len(p) for b, p in enumerate(paths)])
+        at_end = moving & (cursor == path_frames)
         hanging, settling = phase == HANG, phase == SETTLE
         waited += hanging | settling
         swing = hanging & (slow | (waited >= config.max_hang_frames))
@@ -307,6 +311,7 @@ def fling(sim: ClothSim, picks_a: np.ndarray, picks_b: np.ndarray, config: Fling
             x = sim.positions()
             for b in np.flatnonzero(swing):
                 paths[b] = fling_swing_path(targets[b], x[b, :, 2].min(), x[b, :, 2].max(), config, frame_dt)
+                path_frames[b] = len(paths[b])
         release = at_end & (phase == SWING)
         if release.any():
             sim.release(0, release)

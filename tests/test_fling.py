@@ -26,9 +26,7 @@ def shirt_tasks():
     return generate_tasks(make_garment("shirt", seed=1, spacing=0.05), n=4, seed=0, batch=2)
 
 
-def ends_of(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The two ends of a pile (N, 3) along its longest horizontal axis: where a person would grasp."""
-    return bench_script("fling").pile_ends(x)
+ends_of = bench_script("fling").pile_ends  # the pile's two ends along its longest axis: where a person would grasp
 
 
 def picks_for(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
