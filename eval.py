@@ -3,6 +3,7 @@
     python eval.py                                     # the shipped ClothPPO on the five shipped test sets
     python eval.py --policy random,pretrained,ppo-scratch,clothppo --json results.json --markdown results.md
     python eval.py --policy runs/clothppo-cpu/checkpoint.pt --categories shirt --episodes 20
+    python eval.py --policy random,runs/flingbot-cpu/checkpoint.pt,clothppo --categories shirt  # a fling policy too
     python eval.py --policy pretrained,clothppo --categories shirt --visualise 3 --mp4   # outputs/eval/
     python eval.py --tasks my-pants.npz                # a task file of your own (python -m taichi_cloth.tasks)
 
@@ -42,7 +43,7 @@ from taichi_cloth.cli import add_flags, param
 from taichi_cloth.env import ClothUnfoldVectorEnv
 from taichi_cloth.files import atomic_write, write_image, write_video
 from taichi_cloth.garments import CATEGORIES
-from taichi_cloth.primitive import PickPlaceConfig
+from taichi_cloth.primitive import FlingConfig, PickPlaceConfig
 from taichi_cloth.sim import init_taichi
 from taichi_cloth.tasks import DEFAULT_DIR, default_task_file, generate_command, load_tasks
 
@@ -71,7 +72,7 @@ class CheckpointPolicy:
         self.preset = ckpt["preset"]
         self.resolution = int(ckpt["config"]["resolution"])
         self.maps = ActionMaps(ActionMapConfig(**{**ckpt["maps"], "scales": tuple(ckpt["maps"]["scales"])}),
-                               self.resolution)
+                               self.resolution, primitive=ckpt["config"].get("primitive", "place"))
         self.unet = UNet(UNetConfig(**ckpt["unet"])).to(device).eval()
         try:
             self.unet.load_state_dict(ckpt["actor"])
@@ -79,7 +80,8 @@ class CheckpointPolicy:
             raise ValueError(f"checkpoint {path}: its weights do not fit the architecture it records "
                              f"({str(e).splitlines()[0]}); the file is damaged or edited, train it again") from e
         self.logit_scale = float(ckpt["config"].get("logit_scale", 1.0))
-        self.pick_place = ckpt["pick_place"]  # the primitive it was trained with
+        self.pick_place = ckpt["pick_place"]  # the primitive's settings it was trained with
+        self.fling = ckpt.get("fling")  # (files from before the fling have none)
         self.distribution = f"softmax({self.logit_scale:g} x score)"
         self.device = device
 
@@ -155,7 +157,8 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
         reference, source = RandomPolicy.of_preset(preset or "cpu", seed), f"the {preset or 'cpu'!r} preset"
     else:
         first, policy = next(iter(loaded.items()))
-        reference, source = RandomPolicy(policy.maps, policy.resolution, seed, policy.preset), f"checkpoint {first}"
+        place = ActionMaps(policy.maps.config, policy.resolution, policy.maps.camera.workspace)  # random picks and places
+        reference, source = RandomPolicy(place, policy.resolution, seed, policy.preset), f"checkpoint {first}"
 
     def space(p):
         return p.resolution, asdict(p.maps.config)
@@ -170,6 +173,12 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
                 f"space than {source} ({describe_space(reference)}); one table compares policies on one "
                 f"action space: evaluate it on its own, {fix}")
     return [reference if s == "random" else loaded[s] for s in specs]
+
+
+def table_fling(policies: dict) -> FlingConfig:
+    """The fling settings of one table: those the first fling checkpoint was trained with, else the code's."""
+    first = next((p for p in policies.values() if p.maps.primitive == "fling" and getattr(p, "fling", None)), None)
+    return FlingConfig() if first is None else FlingConfig(**first.fling)
 
 
 def table_pick_place(policies: dict, lay_distance: float | None = None):
@@ -221,31 +230,37 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
 
 
 def evaluation_envs(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10,
-                    pick_place=None) -> ClothUnfoldVectorEnv:
-    """The environments `evaluate` plays `policy` in. Policies of the same resolution can share
-    them: every episode starts from its task with its own random stream, so the results are those of
-    fresh environments, and the simulator's kernels are compiled once instead of once per policy."""
+                    pick_place=None, fling=None) -> ClothUnfoldVectorEnv:
+    """The environments `evaluate` plays `policy` in: its primitive, the given settings. Policies
+    of the same resolution and primitive can share them: every episode starts from its task with
+    its own random stream, so the results are those of fresh environments, and the simulator's
+    kernels are compiled once instead of once per policy."""
     return ClothUnfoldVectorEnv(min(num_envs, episodes), category=None, tasks=tasks_path,
                                 resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled",
-                                render_resolution=RENDER_SIZE, pick_place=pick_place)
+                                render_resolution=RENDER_SIZE, pick_place=pick_place,
+                                primitives=(policy.maps.primitive,), fling=fling)
 
 
 def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10, progress=None,
-             pictures: dict | None = None, pick_place=None, envs: ClothUnfoldVectorEnv | None = None) -> dict:
+             pictures: dict | None = None, pick_place=None, envs: ClothUnfoldVectorEnv | None = None,
+             fling=None) -> dict:
     """Run the first `episodes` tasks of a file and return per-episode metrics. `pictures`, if
     given, maps task indices to empty lists; each receives one dict per step of that task's episode
     ({"frame", "world", "coverage", "index", "images", "mask"}: the state before the step, the
-    action, and the policy's input), then {"frame", "coverage"} of the final state. `pick_place`: the
-    primitive's settings (a PickPlaceConfig; default the code's). `envs`: environments from
-    `evaluation_envs` with the same arguments, left open for the next policy (default: made here
-    and closed at the end)."""
+    action, and the policy's input), then {"frame", "coverage"} of the final state. `pick_place`,
+    `fling`: the primitives' settings (a PickPlaceConfig, a FlingConfig; default the code's).
+    `envs`: environments from `evaluation_envs` with the same arguments, left open for the next
+    policy (default: made here and closed at the end)."""
     own = envs is None
     if own:
-        envs = evaluation_envs(policy, tasks_path, episodes, num_envs, max_steps, pick_place)
+        envs = evaluation_envs(policy, tasks_path, episodes, num_envs, max_steps, pick_place, fling)
     elif envs.single_observation_space["rgb"].shape[0] != policy.resolution:
         raise ValueError(f"the environments render {envs.single_observation_space['rgb'].shape[0]}-pixel "
                          f"observations, the policy takes {policy.resolution}: make them with "
                          "evaluation_envs for this policy")
+    elif envs.primitives != (policy.maps.primitive,):
+        raise ValueError(f"the environments run {envs.primitives}, the policy acts with {policy.maps.primitive!r}: "
+                         "make them with evaluation_envs for this policy")
     B, pictures = envs.num_envs, {} if pictures is None else pictures
     policy.begin()
     out = {k: [] for k in ("task", "initial", "final", "best", "steps", "end_reason")}
@@ -457,7 +472,7 @@ def main(argv=None) -> dict:
     files = task_files(args.tasks, args.categories, args.episodes)
     init_taichi(args.arch, offline_cache=True)
     policies = dict(zip(args.policies, load_policies(args.policies, args.seed, args.preset, args.device)))
-    pick_place = table_pick_place(policies, args.lay_distance)
+    pick_place, fling = table_pick_place(policies, args.lay_distance), table_fling(policies)
     primitive = asdict(pick_place)
     for spec, policy in policies.items():
         changed = "" if spec == "random" else pick_place_changes(policy.pick_place, primitive)
@@ -467,15 +482,16 @@ def main(argv=None) -> dict:
     table, started = {}, time.perf_counter()
     with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
         for category, path in files.items():
-            pictures, envs = {}, {}  # envs: one set per observation resolution, shared by the policies
+            pictures, envs = {}, {}  # envs: one set per resolution and primitive, shared by the policies
             for spec, policy in policies.items():
                 bar.set_description(f"{spec} on {category}")
                 pictures[spec] = {t: [] for t in args.draw}
-                if policy.resolution not in envs:
-                    envs[policy.resolution] = evaluation_envs(policy, path, args.episodes, args.num_envs,
-                                                              args.max_steps, pick_place)
+                kind = (policy.resolution, policy.maps.primitive)
+                if kind not in envs:
+                    envs[kind] = evaluation_envs(policy, path, args.episodes, args.num_envs, args.max_steps,
+                                                 pick_place, fling)
                 result = evaluate(policy, path, args.episodes, args.num_envs, args.max_steps, bar, pictures[spec],
-                                  pick_place, envs[policy.resolution])
+                                  pick_place, envs[kind], fling)
                 table.setdefault(spec, {})[category] = summarise(result)
             for shared in envs.values():
                 shared.close()
@@ -486,6 +502,7 @@ def main(argv=None) -> dict:
     print(text)
     out = {"policies": args.policies, "episodes": args.episodes, "max_steps": args.max_steps, "seed": args.seed,
            "num_envs": args.num_envs, "tasks": {c: str(p) for c, p in files.items()}, "pick_place": primitive,
+           "fling": asdict(fling),
            "wall_s": round(time.perf_counter() - started, 1), "results": table}
     for path, content in ((args.json, json.dumps(out, indent=1)), (args.markdown, text)):
         if path:  # written whole or not at all

@@ -4,6 +4,8 @@
     python train.py ppo --preset cpu --init runs/pretrained-cpu/checkpoint.pt --name clothppo-cpu
     python train.py ppo --preset cpu --init none --name ppo-scratch-cpu          # PPO from scratch
     python train.py pretrain --preset cpu --name pretrained-cpu --resume          # continue a killed run
+    python train.py pretrain --primitive fling --label coverage --name flingbot-cpu  # FlingBot
+    python train.py ppo --init runs/pretrained-cpu/checkpoint.pt --reward immediate --name immediate
     torchrun --nproc_per_node 2 train.py pretrain --preset cpu --name ddp         # data parallel
     tensorboard --logdir runs
 
@@ -14,7 +16,9 @@ and `--resume` continues exactly where the killed run was.
 
 Stage 1 (Cloth Funnels): epsilon-greedy on the value maps, exploration 0.5 ** (steps / half-life),
 a replay buffer of recent steps with one-step labels (see policy/labels.py), smooth-L1 between the
-value at the executed pixel and the label. Its greedy policy is the paper's Cloth Funnels-P.
+value at the executed pixel and the label. Its greedy policy is the paper's Cloth Funnels-P;
+with `--primitive fling --label coverage` (flings only, labelled by their coverage gain) it is
+FlingBot.
 Stage 2 (ClothPPO): the actor is the pre-trained UNet, its values the logits (times logit_scale);
 the critic is a second copy with tanh over all maps and one linear layer. Clipped surrogate, GAE,
 rewards divided by a running standard deviation of the discounted return, truncation bootstrapped.
@@ -39,13 +43,13 @@ from policy.agent import Agent
 from policy.checkpoint import (check_architecture, cpu_state, header, load_checkpoint, pick_place_changes,
                                save_checkpoint)
 from policy.episodes import play_episodes
-from policy.labels import step_label
+from policy.labels import LABELS, step_label
 from policy.ppo import RunningStd, compute_gae, ppo_loss
 from policy.presets import PRESETS, action_maps, check_preset
 from policy.sampling import MaskedCategorical, uniform_valid
 from policy.unet import UNetConfig
 from taichi_cloth.cli import add_flags, param
-from taichi_cloth.env import ClothUnfoldVectorEnv, draw_action
+from taichi_cloth.env import PRIMITIVES, REWARDS, ClothUnfoldVectorEnv, draw_action
 from taichi_cloth.primitive import PickPlaceConfig
 from taichi_cloth.render import flat_area
 from taichi_cloth.sim import init_taichi
@@ -74,10 +78,13 @@ class Args:
     rotations: int = param(CPU["rotations"], "rotated views")
     scales: str = param(CPU["scales"], "zoom-out factors of the views, comma separated")
     place_pixels: float = param(CPU["place_pixels"], "place distance, view pixels along the view's +x")
+    fling_pixels: float = param(CPU["fling_pixels"], "a fling's grasps, view pixels either side of its pixel along +x")
     margin: int = param(CPU["margin"], "pick and place stay this many pixels inside the image")
     width: int = param(CPU["width"], "UNet channels at full resolution")
     depth: int = param(CPU["depth"], "UNet down-samplings")
     max_steps: int = param(10, "steps per episode")
+    primitive: str = param("place", "what an action does: place (pick-and-place) or fling (dual-arm, FlingBot's)")
+    reward: str = param("threshold", "episode reward: threshold, over or immediate (the paper's ablation; taichi_cloth/env.py)")
     lay_distance: float = param(PickPlaceConfig().lay_distance, "the pick-and-place's slanted descent, m (0: straight down)")
     learning_rate: float | None = param(None, "Adam learning rate (default 1e-3 in stage 1, 1e-4 in stage 2)")
     # stage 1
@@ -116,6 +123,9 @@ def parse_args(argv=None) -> Args:
     except ValueError as e:
         raise SystemExit(str(e)) from e
     args = Args(**{**{k: v for k, v in preset.items() if k != "total_steps"}, **given})
+    for name, choices in (("primitive", PRIMITIVES), ("reward", REWARDS), ("label", LABELS)):
+        if getattr(args, name) not in choices:
+            raise SystemExit(f"--{name} must be one of {', '.join(choices)}, got {getattr(args, name)!r}")
     if args.init == "none":  # the command line's word for "from scratch"
         args.init = None
     if args.total_steps is None:
@@ -153,6 +163,7 @@ class Run:
         init_taichi(args.arch, seed=seed, offline_cache=True)
         self.envs = ClothUnfoldVectorEnv(args.num_envs, category=None, tasks=args.tasks,
                                          resolution=args.resolution, max_steps=args.max_steps,
+                                         reward=args.reward, primitives=(args.primitive,),
                                          pick_place=PickPlaceConfig(lay_distance=args.lay_distance),
                                          autoreset_mode="Disabled")
         garment = self.envs.garment
@@ -175,9 +186,9 @@ class Run:
         if args.stage == "ppo" and args.init is not None and not args.resume:
             ckpt = load_checkpoint(args.init)
             check_architecture(ckpt, asdict(args), args.init)
-            changed = pick_place_changes(ckpt["pick_place"], asdict(self.envs.pick_place))
+            changed = self.primitive_changes(ckpt)
             if changed and self.rank == 0:
-                print(f"note: {args.init} was trained with other pick-and-place settings ({changed}); "
+                print(f"note: {args.init} was trained with other {self.primitive_name} settings ({changed}); "
                       "fine-tuning it on this run's", file=sys.stderr)
             self.agent.actor.load_state_dict(ckpt["actor"])
             self.agent.critic.unet.load_state_dict(ckpt["actor"])  # the critic starts from a copy too
@@ -193,6 +204,19 @@ class Run:
                 self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     # ------------------------------------------------------------------ shared pieces
+    @property
+    def primitive_name(self) -> str:
+        return {"place": "pick-and-place", "fling": "fling"}[self.args.primitive]
+
+    def primitive_settings(self) -> dict:
+        """What checkpoints record of the primitives: the pick-and-place's settings, and the fling's."""
+        return {"pick_place": asdict(self.envs.pick_place), "fling": asdict(self.envs.fling)}
+
+    def primitive_changes(self, state: dict) -> str:
+        """Where the settings `state` recorded for this run's primitive differ from this run's ('' if none)."""
+        key = "pick_place" if self.args.primitive == "place" else "fling"
+        return pick_place_changes(state.get(key) or {}, self.primitive_settings()[key])
+
     def allreduce_gradients(self) -> None:
         if not self.distributed:
             return
@@ -260,7 +284,7 @@ class Run:
         index = record["index"][:1]
         world = self.maps.decode(index, views)[0]
         rgb = (images[0, :3].permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8).copy()
-        draw_action(rgb, self.maps.camera, world)
+        draw_action(rgb, self.maps.camera, world, self.maps.primitive)
         self.writer.add_image("observation/action", rgb, x, dataformats="HWC")
         tiles = probs / probs.max().clamp(min=1e-12)
         grid = torch.cat([torch.cat(list(tiles[r]), dim=1) for r in range(tiles.shape[0])], dim=0)
@@ -272,15 +296,14 @@ class Run:
         return {**header(), "stage": self.args.stage, "preset": self.args.preset, "config": asdict(self.args),
                 "step": self.global_step, "rounds": self.rounds, "actor": cpu_state(self.agent.actor),
                 "critic": cpu_state(self.agent.critic) if self.agent.critic is not None else None,
-                "unet": asdict(self.unet_config), "maps": asdict(self.maps.config),
-                "pick_place": asdict(self.envs.pick_place)}
+                "unet": asdict(self.unet_config), "maps": asdict(self.maps.config), **self.primitive_settings()}
 
     def save(self) -> None:
         """runs/<name>/checkpoint.pt (the policy, small) and resume-rank<r>.pt (everything else)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
             save_checkpoint(self.checkpoint(), self.run_dir / "checkpoint.pt")
-        state = {**header(), "config": asdict(self.args), "pick_place": asdict(self.envs.pick_place),
+        state = {**header(), "config": asdict(self.args), **self.primitive_settings(),
                  "preset": self.args.preset, "step": self.step, "global_step": self.global_step,
                  "rounds": self.rounds, "grad_updates": self.grad_updates,
                  "actor": cpu_state(self.agent.actor),
@@ -297,10 +320,13 @@ class Run:
         check_architecture(state, asdict(self.args), path)
         if state["config"]["stage"] != self.args.stage:
             raise ValueError(f"{path} is a {state['config']['stage']} run, not {self.args.stage}")
-        changed = pick_place_changes(state["pick_place"], asdict(self.envs.pick_place))
+        played = {k: state["config"].get(k, v) for k, v in (("reward", "threshold"), ("label", "canonical"))}
+        changed = [f"{k} {v} -> {getattr(self.args, k)}" for k, v in played.items() if v != getattr(self.args, k)]
+        if self.primitive_changes(state):
+            changed.insert(0, f"{self.primitive_name}: {self.primitive_changes(state)}")
         if changed:
-            raise ValueError(f"{path} was played with other pick-and-place settings ({changed}): resume with "
-                             "the code that started the run, or start a new run with --name")
+            raise ValueError(f"{path} was played with other settings ({'; '.join(changed)}): resume with the code "
+                             "and flags that started the run, or start a new run with --name")
         self.agent.actor.load_state_dict(state["actor"])
         if self.agent.critic is not None:
             self.agent.critic.load_state_dict(state["critic"])

@@ -9,19 +9,29 @@ from taichi_cloth.render import WORKSPACE
 from .maps import ActionMapConfig, ActionMaps
 
 PRESETS = {
-    "cpu": {"resolution": 64, "rotations": 8, "scales": "1,2,3", "place_pixels": 5.0, "margin": 8,
+    "cpu": {"resolution": 64, "rotations": 8, "scales": "1,2,3", "place_pixels": 5.0, "fling_pixels": 8.0, "margin": 8,
             "width": 8, "depth": 3, "replay_size": 2048, "warmup_steps": 256, "grad_steps": 8,
             "grad_every": 32, "explore_half_life": 800.0, "num_envs": 4, "epochs": 2, "minibatch_size": 8,
             "logit_scale": 10.0,
             "total_steps": {"pretrain": 3000, "ppo": 1000}},
     "paper": {"resolution": 128, "rotations": 16, "scales": "1,1.5,2,2.5,3", "place_pixels": 10.0,
-              "margin": 16, "width": 24, "depth": 4, "replay_size": 4096, "warmup_steps": 2048,
+              "fling_pixels": 16.0, "margin": 16, "width": 24, "depth": 4, "replay_size": 4096, "warmup_steps": 2048,
               "grad_steps": 8, "grad_every": 128, "explore_half_life": 5000.0, "num_envs": 8,
               "epochs": 5, "minibatch_size": 32, "logit_scale": 1.0,
               "total_steps": {"pretrain": 100_000, "ppo": 10_000}},
 }
 # what defines the network and its inputs: a checkpoint is only usable with the same values
 ARCHITECTURE = ("resolution", "rotations", "scales", "place_pixels", "margin", "width", "depth")
+
+
+def architecture(config: dict) -> dict:
+    """The values of a run's config that a checkpoint must share to be used: ARCHITECTURE, the
+    primitive (files from before the fling are pick-and-place) and, for a fling, its grasp spacing."""
+    values = {k: config[k] for k in ARCHITECTURE}
+    values["primitive"] = config.get("primitive", "place")
+    if values["primitive"] == "fling":
+        values["fling_pixels"] = config["fling_pixels"]
+    return values
 
 
 def check_preset(name: str) -> dict:
@@ -31,8 +41,10 @@ def check_preset(name: str) -> dict:
     return PRESETS[name]
 
 
-def action_maps(values: dict, workspace: float = WORKSPACE) -> ActionMaps:
-    """The ActionMaps of a run's (or a preset's) resolution, rotations, scales, place_pixels, margin."""
+def action_maps(values: dict, workspace: float = WORKSPACE, primitive: str | None = None) -> ActionMaps:
+    """The ActionMaps of a run's (or a preset's) resolution, rotations, scales, place_pixels,
+    fling_pixels, margin, for `primitive` (default the values' own, else pick-and-place)."""
     scales = tuple(float(s) for s in str(values["scales"]).split(","))
-    config = ActionMapConfig(values["rotations"], scales, values["place_pixels"], values["margin"])
-    return ActionMaps(config, values["resolution"], workspace)
+    config = ActionMapConfig(values["rotations"], scales, values["place_pixels"], values["margin"],
+                             fling_pixels=values.get("fling_pixels", ActionMapConfig.fling_pixels))
+    return ActionMaps(config, values["resolution"], workspace, primitive or values.get("primitive", "place"))

@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 import torch
 
+import eval
 import train
 from policy.checkpoint import VERSION, check_architecture, header, load_checkpoint
 from policy.maps import ActionMapConfig, ActionMaps
 from policy.ppo import RunningStd, compute_gae, ppo_loss
 from policy.presets import PRESETS
 from policy.unet import UNet, UNetConfig
-from taichi_cloth.primitive import PickPlaceConfig
+from taichi_cloth.primitive import FlingConfig, PickPlaceConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--resolution", "32", "--rotations", "2", "--scales", "1,2", "--place-pixels", "3", "--margin", "2",
@@ -126,8 +127,13 @@ def test_args_defaults_are_the_cpu_preset():
     assert train.parse_args(["ppo", "--init", "none"]).init is None  # the command line's "from scratch"
     assert train.parse_args(["pretrain", "--lay-distance", "0"]).lay_distance == 0.0
     assert train.parse_args(["ppo", "--no-reward-scaling"]).reward_scaling is False
+    flingbot = train.parse_args(["pretrain", "--primitive", "fling", "--label", "coverage", "--reward", "over"])
+    assert (flingbot.primitive, flingbot.label, flingbot.reward, flingbot.fling_pixels) == ("fling", "coverage", "over", 8.0)
     with pytest.raises(SystemExit):
         train.parse_args(["pretrain", "--preset", "laptop"])
+    for flag, word in (("--primitive", "wave"), ("--reward", "bonus"), ("--label", "depth")):
+        with pytest.raises(SystemExit, match=f"{flag} must be one of .*, got '{word}'"):
+            train.parse_args(["pretrain", flag, word])
 
 
 # ---------------------------------------------------------------------------------- end to end
@@ -241,6 +247,9 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, towel_task_file):
     with pytest.raises(ValueError, match="lay_distance 0.0 -> 0.2"):
         train_in_process(*again, **kwargs)
     assert resume.read_bytes() == before
+    with pytest.raises(ValueError, match="reward threshold -> immediate"):  # nor with another reward
+        train_in_process(*again, "--reward", "immediate", **kwargs)
+    assert resume.read_bytes() == before
     del state["pick_place"]
     torch.save({**state, "version": 1}, resume)  # a version 1 file without the record: lowered straight down
     with pytest.raises(ValueError, match="lay_distance 0.0 -> 0.2"):
@@ -270,6 +279,45 @@ def test_checkpoints_never_run_code(tmp_path):
     other = {"config": asdict(train.parse_args(["pretrain", "--preset", "paper"])), "preset": "paper"}
     with pytest.raises(ValueError, match="--preset paper"):
         check_architecture(other, args, "x.pt")
+
+
+def test_flingbot_trains_on_flings_and_plays_them(tmp_path, towel_task_file, monkeypatch):
+    """Stage 1 with --primitive fling --label coverage (FlingBot): the environments fling, the
+    checkpoint records the primitive, its settings and the reward, eval.py plays it with flings,
+    and a pick-and-place run refuses it as its start."""
+    made = []
+    real = train.ClothUnfoldVectorEnv
+    monkeypatch.setattr(train, "ClothUnfoldVectorEnv", lambda *a, **k: made.append(k) or real(*a, **k))
+    out = train_in_process("pretrain", "--name", "flingbot", "--primitive", "fling", "--label", "coverage",
+                           "--reward", "immediate", "--fling-pixels", "4", "--total-steps", "4",
+                           runs=tmp_path, tasks=towel_task_file)
+    assert (made[0]["primitives"], made[0]["reward"]) == (("fling",), "immediate")
+    ckpt = load_checkpoint(out["checkpoint"])
+    assert (ckpt["config"]["primitive"], ckpt["config"]["reward"], ckpt["maps"]["fling_pixels"]) == ("fling", "immediate", 4.0)
+    assert ckpt["fling"] == asdict(FlingConfig())
+    assert "observation/action" in scalar_tags(tmp_path / "flingbot")
+    policy = eval.CheckpointPolicy(out["checkpoint"])
+    assert policy.maps.primitive == "fling" and eval.table_fling({"f": policy}) == FlingConfig()
+    pictures = {0: []}
+    result = eval.evaluate(policy, towel_task_file, 2, 2, max_steps=1, pictures=pictures)
+    assert result["actions"] == 2 and len(pictures[0]) == 2
+    left, right = pictures[0][0]["world"][:2], pictures[0][0]["world"][2:]  # the grasps, either side of the centre
+    view = policy.maps.views(pictures[0][0]["images"], pictures[0][0]["mask"])
+    r, s, row, col = policy.maps.unravel(torch.tensor([pictures[0][0]["index"]]))
+    theta = view.theta[0, r, s]
+    centre = policy.maps.camera.pixel_to_world(*(v.numpy() for v in policy.maps.view_to_image(theta, row, col)))
+    np.testing.assert_allclose((left + right) / 2, np.ravel(centre), atol=1e-9)
+    # one table with random (a random pick-and-place), each in environments of its own primitive
+    random, flingbot = eval.load_policies(["random", out["checkpoint"]])
+    assert (random.maps.primitive, flingbot.maps.primitive) == ("place", "fling")
+    place_envs = eval.evaluation_envs(random, towel_task_file, 2, 2, max_steps=1)
+    with pytest.raises(ValueError, match="the environments run \\('place',\\), the policy acts with 'fling'"):
+        eval.evaluate(policy, towel_task_file, 2, 2, max_steps=1, envs=place_envs)
+    table = eval.main(["--policy", f"random,{out['checkpoint']}", "--tasks", str(towel_task_file),
+                       "--episodes", "2", "--max-steps", "1"])
+    assert table["fling"] == asdict(FlingConfig()) and len(table["results"]) == 2
+    with pytest.raises(ValueError, match=r"primitive: checkpoint 'fling', run 'place'\); use --primitive fling"):
+        train_in_process("ppo", "--init", out["checkpoint"], "--name", "bad", runs=tmp_path, tasks=towel_task_file)
 
 
 @pytest.mark.slow
