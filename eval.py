@@ -35,8 +35,8 @@ from policy import figures
 from policy.agent import action_scores
 from policy.checkpoint import load_checkpoint, pick_place_changes
 from policy.episodes import NO_VALID_PICK, play_episodes
-from policy.maps import ActionMapConfig, ActionMaps
-from policy.presets import PRESETS, action_maps
+from policy.maps import ActionMapConfig, ActionMaps, MultiViews, make_maps
+from policy.presets import PRESETS, action_maps, primitives_of
 from policy.sampling import MaskedCategorical, uniform_valid
 from policy.unet import UNet, UNetConfig
 from taichi_cloth.cli import add_flags, param
@@ -71,8 +71,8 @@ class CheckpointPolicy:
                              f"checkpoint.pt beside it")
         self.preset = ckpt["preset"]
         self.resolution = int(ckpt["config"]["resolution"])
-        self.maps = ActionMaps(ActionMapConfig(**{**ckpt["maps"], "scales": tuple(ckpt["maps"]["scales"])}),
-                               self.resolution, primitive=ckpt["config"].get("primitive", "place"))
+        self.maps = make_maps(ActionMapConfig(**{**ckpt["maps"], "scales": tuple(ckpt["maps"]["scales"])}),
+                              self.resolution, primitives=primitives_of(ckpt["config"]))
         self.unet = UNet(UNetConfig(**ckpt["unet"])).to(device).eval()
         try:
             self.unet.load_state_dict(ckpt["actor"])
@@ -90,14 +90,17 @@ class CheckpointPolicy:
 
     def scores(self, views) -> torch.Tensor:
         with torch.no_grad():
-            return action_scores(self.unet, views.images.to(self.device)).cpu()
+            return action_scores(self.unet, views.to(self.device)).cpu()
 
     def act(self, views, tasks=None) -> torch.Tensor:
         return MaskedCategorical(self.scores(views), views.flat_valid.cpu()).argmax()
 
     def probabilities(self, views) -> torch.Tensor:
-        """(B, R, S, H, W): the stage 2 sampling distribution, softmax(logit_scale x score) over valid actions."""
+        """(B, R, S, H, W): the stage 2 sampling distribution, softmax(logit_scale x score) over valid
+        actions; (B, P, R, S, H, W) over the maps of P primitives (MultiViews)."""
         probs = MaskedCategorical(self.logit_scale * self.scores(views), views.flat_valid.cpu()).probs
+        if isinstance(views, MultiViews):
+            return probs.reshape(len(probs), len(views.per_primitive), *views.per_primitive[0].valid.shape[1:])
         return probs.reshape(views.valid.shape)
 
 
@@ -177,7 +180,7 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
 
 def table_fling(policies: dict) -> FlingConfig:
     """The fling settings of one table: those the first fling checkpoint was trained with, else the code's."""
-    first = next((p for p in policies.values() if p.maps.primitive == "fling" and getattr(p, "fling", None)), None)
+    first = next((p for p in policies.values() if "fling" in p.maps.primitives and getattr(p, "fling", None)), None)
     return FlingConfig() if first is None else FlingConfig(**first.fling)
 
 
@@ -231,14 +234,14 @@ def task_files(tasks: str | None, categories: list[str] | None, episodes: int) -
 
 def evaluation_envs(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10,
                     pick_place=None, fling=None) -> ClothUnfoldVectorEnv:
-    """The environments `evaluate` plays `policy` in: its primitive, the given settings. Policies
-    of the same resolution and primitive can share them: every episode starts from its task with
+    """The environments `evaluate` plays `policy` in: its primitives, the given settings. Policies
+    of the same resolution and primitives can share them: every episode starts from its task with
     its own random stream, so the results are those of fresh environments, and the simulator's
     kernels are compiled once instead of once per policy."""
     return ClothUnfoldVectorEnv(min(num_envs, episodes), category=None, tasks=tasks_path,
                                 resolution=policy.resolution, max_steps=max_steps, autoreset_mode="Disabled",
                                 render_resolution=RENDER_SIZE, pick_place=pick_place,
-                                primitives=(policy.maps.primitive,), fling=fling)
+                                primitives=policy.maps.primitives, fling=fling)
 
 
 def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 10, progress=None,
@@ -258,8 +261,8 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
         raise ValueError(f"the environments render {envs.single_observation_space['rgb'].shape[0]}-pixel "
                          f"observations, the policy takes {policy.resolution}: make them with "
                          "evaluation_envs for this policy")
-    elif envs.primitives != (policy.maps.primitive,):
-        raise ValueError(f"the environments run {envs.primitives}, the policy acts with {policy.maps.primitive!r}: "
+    elif envs.primitives != policy.maps.primitives:
+        raise ValueError(f"the environments run {envs.primitives}, the policy acts with {policy.maps.primitives}: "
                          "make them with evaluation_envs for this policy")
     B, pictures = envs.num_envs, {} if pictures is None else pictures
     policy.begin()
@@ -277,12 +280,12 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
 
         drawn = {b: pictures[int(task[b])] for b in range(n) if int(task[b]) in pictures}
 
-        def draw(world, acting):
+        def draw(world, acting, kinds):
             """Before each step: the state and action of every drawn episode still going."""
-            frames = envs.frames(world)
+            frames = envs.frames(world, kinds)
             for b, steps in drawn.items():
                 if acting[b]:
-                    steps.append({"frame": frames[b], "world": world[b]})
+                    steps.append({"frame": frames[b], "world": world[b], "primitive": policy.maps.primitives[kinds[b]]})
 
         records, _, initial = play_episodes(envs, policy.maps, choose, task, reset_mask=np.arange(B) < n,
                                             before_step=draw if drawn else None)
@@ -399,10 +402,20 @@ def save_pictures(pictures: dict, category: str, out_dir: Path, policies: dict, 
             if len(steps) > 1:
                 first = steps[0]
                 views = policy.maps.views(first["images"], first["mask"])
-                figure = figures.probability_figure(
-                    policy.maps, first["images"][0], views, policy.probabilities(views)[0], first["index"],
-                    first["world"], f"{label(spec)}, {category} task {t}, step 0: {policy.distribution}")
-                written.append(write_image(figure, out_dir / f"{category}-task{t}-{names[spec]}-probabilities.png"))
+                probs = policy.probabilities(views)[0]
+                title = f"{label(spec)}, {category} task {t}, step 0: {policy.distribution}"
+                if isinstance(views, MultiViews):  # a figure per primitive, the chosen action on its own
+                    k, within = policy.maps.split(torch.tensor([first["index"]]))
+                    for p, maps in enumerate(policy.maps.maps):
+                        figure = figures.probability_figure(
+                            maps, first["images"][0], views.per_primitive[p], probs[p],
+                            int(within[0]) if int(k[0]) == p else None, first["world"], f"{title}, {maps.primitive}")
+                        written.append(write_image(
+                            figure, out_dir / f"{category}-task{t}-{names[spec]}-probabilities-{maps.primitive}.png"))
+                else:
+                    figure = figures.probability_figure(policy.maps, first["images"][0], views, probs, first["index"],
+                                                        first["world"], title)
+                    written.append(write_image(figure, out_dir / f"{category}-task{t}-{names[spec]}-probabilities.png"))
             if mp4:
                 frames = figures.episode_panels(steps, box, 2 * figures.FRAME_SIZE)
                 # the end state is shown twice as long as the steps
@@ -482,11 +495,11 @@ def main(argv=None) -> dict:
     table, started = {}, time.perf_counter()
     with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
         for category, path in files.items():
-            pictures, envs = {}, {}  # envs: one set per resolution and primitive, shared by the policies
+            pictures, envs = {}, {}  # envs: one set per resolution and primitives, shared by the policies
             for spec, policy in policies.items():
                 bar.set_description(f"{spec} on {category}")
                 pictures[spec] = {t: [] for t in args.draw}
-                kind = (policy.resolution, policy.maps.primitive)
+                kind = (policy.resolution, policy.maps.primitives)
                 if kind not in envs:
                     envs[kind] = evaluation_envs(policy, path, args.episodes, args.num_envs, args.max_steps,
                                                  pick_place, fling)

@@ -4,7 +4,8 @@
     python train.py ppo --preset cpu --init runs/pretrained-cpu/checkpoint.pt --name clothppo-cpu
     python train.py ppo --preset cpu --init none --name ppo-scratch-cpu          # PPO from scratch
     python train.py pretrain --preset cpu --name pretrained-cpu --resume          # continue a killed run
-    python train.py pretrain --primitive fling --label coverage --name flingbot-cpu  # FlingBot
+    python train.py pretrain --primitives fling --label coverage --name flingbot-cpu      # FlingBot
+    python train.py pretrain --primitives place,fling --name clothfunnels-cpu             # Cloth Funnels
     python train.py ppo --init runs/pretrained-cpu/checkpoint.pt --reward immediate --name immediate
     torchrun --nproc_per_node 2 train.py pretrain --preset cpu --name ddp         # data parallel
     tensorboard --logdir runs
@@ -17,8 +18,9 @@ and `--resume` continues exactly where the killed run was.
 Stage 1 (Cloth Funnels): epsilon-greedy on the value maps, exploration 0.5 ** (steps / half-life),
 a replay buffer of recent steps with one-step labels (see policy/labels.py), smooth-L1 between the
 value at the executed pixel and the label. Its greedy policy is the paper's Cloth Funnels-P;
-with `--primitive fling --label coverage` (flings only, labelled by their coverage gain) it is
-FlingBot.
+with `--primitives fling --label coverage` (flings only, labelled by their coverage gain) it is
+FlingBot, and with `--primitives place,fling` (the UNet scores each primitive's maps with a head of
+its own; the greedy action is the best of both) Cloth Funnels.
 Stage 2 (ClothPPO): the actor is the pre-trained UNet, its values the logits (times logit_scale);
 the critic is a second copy with tanh over all maps and one linear layer. Clipped surrogate, GAE,
 rewards divided by a running standard deviation of the discounted return, truncation bootstrapped.
@@ -45,11 +47,11 @@ from policy.checkpoint import (check_architecture, cpu_state, header, load_check
 from policy.episodes import play_episodes
 from policy.labels import LABELS, step_label
 from policy.ppo import RunningStd, compute_gae, ppo_loss
-from policy.presets import PRESETS, action_maps, check_preset
+from policy.presets import PRESETS, action_maps, check_preset, primitives_of
 from policy.sampling import MaskedCategorical, uniform_valid
 from policy.unet import UNetConfig
 from taichi_cloth.cli import add_flags, param
-from taichi_cloth.env import PRIMITIVES, REWARDS, ClothUnfoldVectorEnv, draw_action
+from taichi_cloth.env import REWARDS, ClothUnfoldVectorEnv, check_primitives, draw_action
 from taichi_cloth.primitive import PickPlaceConfig
 from taichi_cloth.render import flat_area
 from taichi_cloth.sim import init_taichi
@@ -83,7 +85,7 @@ class Args:
     width: int = param(CPU["width"], "UNet channels at full resolution")
     depth: int = param(CPU["depth"], "UNet down-samplings")
     max_steps: int = param(10, "steps per episode")
-    primitive: str = param("place", "what an action does: place (pick-and-place) or fling (dual-arm, FlingBot's)")
+    primitives: str = param("place", "what an action can do: place (pick-and-place), fling (dual-arm) or place,fling")
     reward: str = param("threshold", "episode reward: threshold, over or immediate (the paper's ablation; taichi_cloth/env.py)")
     lay_distance: float = param(PickPlaceConfig().lay_distance, "the pick-and-place's slanted descent, m (0: straight down)")
     learning_rate: float | None = param(None, "Adam learning rate (default 1e-3 in stage 1, 1e-4 in stage 2)")
@@ -123,9 +125,13 @@ def parse_args(argv=None) -> Args:
     except ValueError as e:
         raise SystemExit(str(e)) from e
     args = Args(**{**{k: v for k, v in preset.items() if k != "total_steps"}, **given})
-    for name, choices in (("primitive", PRIMITIVES), ("reward", REWARDS), ("label", LABELS)):
+    for name, choices in (("reward", REWARDS), ("label", LABELS)):
         if getattr(args, name) not in choices:
             raise SystemExit(f"--{name} must be one of {', '.join(choices)}, got {getattr(args, name)!r}")
+    try:
+        check_primitives(primitives_of(asdict(args)))
+    except ValueError as e:
+        raise SystemExit(f"--primitives: {e}") from e
     if args.init == "none":  # the command line's word for "from scratch"
         args.init = None
     if args.total_steps is None:
@@ -163,7 +169,7 @@ class Run:
         init_taichi(args.arch, seed=seed, offline_cache=True)
         self.envs = ClothUnfoldVectorEnv(args.num_envs, category=None, tasks=args.tasks,
                                          resolution=args.resolution, max_steps=args.max_steps,
-                                         reward=args.reward, primitives=(args.primitive,),
+                                         reward=args.reward, primitives=primitives_of(asdict(args)),
                                          pick_place=PickPlaceConfig(lay_distance=args.lay_distance),
                                          autoreset_mode="Disabled")
         garment = self.envs.garment
@@ -171,7 +177,7 @@ class Run:
         self.rest[:, :2] -= self.rest[:, :2].mean(axis=0)
         self.flat_area = flat_area(garment.rest_positions, garment.faces)
         self.maps = action_maps(asdict(args), self.envs.workspace)
-        self.unet_config = UNetConfig(width=args.width, depth=args.depth)
+        self.unet_config = UNetConfig(width=args.width, depth=args.depth, heads=len(self.maps.primitives))
         self.agent = Agent(self.unet_config, self.maps.n_actions, args.logit_scale,
                            critic=args.stage == "ppo").to(self.device)
         self.run_dir = Path(args.runs_dir) / args.name
@@ -188,7 +194,7 @@ class Run:
             check_architecture(ckpt, asdict(args), args.init)
             changed = self.primitive_changes(ckpt)
             if changed and self.rank == 0:
-                print(f"note: {args.init} was trained with other {self.primitive_name} settings ({changed}); "
+                print(f"note: {args.init} was trained with other settings ({changed}); "
                       "fine-tuning it on this run's", file=sys.stderr)
             self.agent.actor.load_state_dict(ckpt["actor"])
             self.agent.critic.unet.load_state_dict(ckpt["actor"])  # the critic starts from a copy too
@@ -204,18 +210,19 @@ class Run:
                 self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     # ------------------------------------------------------------------ shared pieces
-    @property
-    def primitive_name(self) -> str:
-        return {"place": "pick-and-place", "fling": "fling"}[self.args.primitive]
-
     def primitive_settings(self) -> dict:
         """What checkpoints record of the primitives: the pick-and-place's settings, and the fling's."""
         return {"pick_place": asdict(self.envs.pick_place), "fling": asdict(self.envs.fling)}
 
     def primitive_changes(self, state: dict) -> str:
-        """Where the settings `state` recorded for this run's primitive differ from this run's ('' if none)."""
-        key = "pick_place" if self.args.primitive == "place" else "fling"
-        return pick_place_changes(state.get(key) or {}, self.primitive_settings()[key])
+        """Where the settings `state` recorded for this run's primitives differ from this run's
+        ('' if none), e.g. 'pick-and-place: lay_distance 0.2 -> 0.0'."""
+        changes = []
+        for name, key, primitive in (("pick-and-place", "pick_place", "place"), ("fling", "fling", "fling")):
+            if primitive in self.maps.primitives:
+                changed = pick_place_changes(state.get(key) or {}, self.primitive_settings()[key])
+                changes += [f"{name}: {changed}"] * bool(changed)
+        return "; ".join(changes)
 
     def allreduce_gradients(self) -> None:
         if not self.distributed:
@@ -280,13 +287,14 @@ class Run:
         images, mask = record["images"][:1], record["mask"][:1]
         views = self.maps.views(images, mask)
         with torch.no_grad():
-            probs = self.agent.distribution(views).probs.reshape(self.maps.shape)
-        index = record["index"][:1]
-        world = self.maps.decode(index, views)[0]
+            probs = self.agent.distribution(views).probs[0]
+        kinds, world = self.maps.decode_actions(record["index"][:1], views)
         rgb = (images[0, :3].permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8).copy()
-        draw_action(rgb, self.maps.camera, world, self.maps.primitive)
+        draw_action(rgb, self.maps.camera, world[0], self.maps.primitives[kinds[0]])
         self.writer.add_image("observation/action", rgb, x, dataformats="HWC")
-        tiles = probs / probs.max().clamp(min=1e-12)
+        tiles = probs / probs.max().clamp(min=1e-12)  # each primitive's R x S maps, one block of rows each
+        R, S, H, W = self.maps.config.rotations, len(self.maps.config.scales), self.maps.resolution, self.maps.resolution
+        tiles = tiles.reshape(-1, S, H, W)
         grid = torch.cat([torch.cat(list(tiles[r]), dim=1) for r in range(tiles.shape[0])], dim=0)
         self.writer.add_image("observation/action_probability", grid[None].cpu(), x)
 
@@ -323,7 +331,7 @@ class Run:
         played = {k: state["config"].get(k, v) for k, v in (("reward", "threshold"), ("label", "canonical"))}
         changed = [f"{k} {v} -> {getattr(self.args, k)}" for k, v in played.items() if v != getattr(self.args, k)]
         if self.primitive_changes(state):
-            changed.insert(0, f"{self.primitive_name}: {self.primitive_changes(state)}")
+            changed.insert(0, self.primitive_changes(state))
         if changed:
             raise ValueError(f"{path} was played with other settings ({'; '.join(changed)}): resume with the code "
                              "and flags that started the run, or start a new run with --name")
@@ -382,9 +390,12 @@ class Replay:
 
 
 def pretrain_loss(unet: nn.Module, maps, images, mask, index, label) -> torch.Tensor:
-    """Smooth-L1 between the value at each executed pixel and its label (only that view is built)."""
-    r, s, row, col = maps.unravel(index)
-    values = unet(maps.views_at(images, mask, r, s))[torch.arange(len(index)), row, col]
+    """Smooth-L1 between the value at each executed pixel (its primitive's head) and its label;
+    only the executed views are built."""
+    views, head, row, col = maps.executed_views(images, mask, index)
+    out = unet(views)
+    out = out[:, None] if out.ndim == 3 else out
+    values = out[torch.arange(len(index)), head, row, col]
     return F.smooth_l1_loss(values, label)
 
 
@@ -533,8 +544,8 @@ def ppo_update(run: Run, rollout: list[dict]) -> dict:
             run.grad_updates += 1
             history.append({key: float(v.detach()) for key, v in loss.items()})
     with torch.no_grad():
-        views = run.maps.views(images, mask)
-        predicted = torch.cat([run.agent.critic(views.images[i:i + 16]) for i in range(0, len(rollout), 16)])
+        predicted = torch.cat([run.agent.critic(run.maps.views(images[i:i + 16], mask[i:i + 16]))
+                               for i in range(0, len(rollout), 16)])
         explained = 1 - torch.var(returns - predicted) / torch.var(returns).clamp(min=1e-8)
     mean = {key: float(np.mean([h[key] for h in history])) for key in history[0]}
     return {"losses/value_loss": mean["value"], "losses/policy_loss": mean["policy"],

@@ -47,7 +47,7 @@ def bench(preset: str, batch: int, device: str) -> dict:
 
     def forward_backward():
         views = maps.views(images, mask)
-        dist = MaskedCategorical(action_scores(unet, views.images), views.flat_valid)
+        dist = MaskedCategorical(action_scores(unet, views), views.flat_valid)
         dist.log_prob(dist.argmax()).sum().backward()
 
     forward()

@@ -10,13 +10,18 @@ is a second UNet with tanh over all its maps and one linear layer: the value of 
 import torch
 import torch.nn as nn
 
+from .maps import MultiViews
 from .sampling import MaskedCategorical
 from .unet import UNet, UNetConfig
 
 
-def action_scores(unet: nn.Module, images: torch.Tensor) -> torch.Tensor:
-    """Per-pixel scores of all views (B, R, S, C, H, W) -> (B, R*S*H*W)."""
-    return unet(images.flatten(0, 2)).reshape(images.shape[0], -1)
+def action_scores(unet: nn.Module, views) -> torch.Tensor:
+    """Per-pixel scores of all views -> (B, A): of Views (B, R, S, C, H, W), (B, R*S*H*W); of
+    MultiViews, each primitive's views scored by its head of the UNet, one after the other."""
+    if isinstance(views, MultiViews):
+        return torch.cat([unet(v.images.flatten(0, 2))[:, k].reshape(v.images.shape[0], -1)
+                          for k, v in enumerate(views.per_primitive)], dim=1)
+    return unet(views.images.flatten(0, 2)).reshape(views.images.shape[0], -1)
 
 
 class Critic(nn.Module):
@@ -26,8 +31,8 @@ class Critic(nn.Module):
         super().__init__()
         self.unet, self.head = unet, nn.Linear(n_actions, 1)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:  # (B, R, S, C, H, W) -> (B,)
-        return self.head(torch.tanh(action_scores(self.unet, images)))[:, 0]
+    def forward(self, views) -> torch.Tensor:  # views of B observations -> (B,)
+        return self.head(torch.tanh(action_scores(self.unet, views)))[:, 0]
 
 
 class Agent(nn.Module):
@@ -41,7 +46,7 @@ class Agent(nn.Module):
 
     def scores(self, views) -> torch.Tensor:
         """(B, A) the actor's score of every action of `views` (valid or not)."""
-        return action_scores(self.actor, views.images)
+        return action_scores(self.actor, views)
 
     def distribution(self, views, valid: torch.Tensor | None = None) -> MaskedCategorical:
         """softmax(logit_scale x score) over the valid actions (`valid` (B, A), default the views')."""
@@ -49,7 +54,7 @@ class Agent(nn.Module):
                                  views.flat_valid if valid is None else valid)
 
     def get_value(self, views) -> torch.Tensor:
-        return self.critic(views.images)
+        return self.critic(views)
 
     def get_action_and_value(self, views, action: torch.Tensor | None = None,
                              generator: torch.Generator | None = None, valid: torch.Tensor | None = None):

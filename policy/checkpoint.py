@@ -62,11 +62,11 @@ def pick_place_changes(played: dict, now: dict) -> str:
 def check_architecture(state: dict, config: dict, path) -> None:
     """The checkpoint's network and action space must be those of `config` (a run's values)."""
     theirs, ours = architecture(state["config"]), architecture(config)
-    keys = ["primitive"] if theirs["primitive"] != ours["primitive"] else list({**theirs, **ours})
+    keys = ["primitives"] if theirs["primitives"] != ours["primitives"] else list({**theirs, **ours})
     mismatched = {k: (theirs.get(k), ours.get(k)) for k in keys if theirs.get(k) != ours.get(k)}
     if mismatched:
         detail = ", ".join(f"{k}: checkpoint {a!r}, run {b!r}" for k, (a, b) in mismatched.items())
-        fix = f"--primitive {theirs['primitive']}" if "primitive" in mismatched else f"--preset {state['preset']}"
+        fix = f"--primitives {theirs['primitives']}" if "primitives" in mismatched else f"--preset {state['preset']}"
         raise ValueError(f"checkpoint {path} was trained with preset {state['preset']!r} and does not fit "
                          f"this run ({detail}); use {fix} or a matching checkpoint")
 

@@ -11,23 +11,25 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode
 
-from policy.maps import ActionMaps, observation_tensors
+from policy.maps import observation_tensors
 
 NO_VALID_PICK = "no_valid_pick"
 
 
-def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, device="cpu",
+def play_episodes(envs, maps, choose, task_index, reset_mask=None, device="cpu",
                   before_step=None) -> tuple[list[dict], tuple, np.ndarray]:
     """Every environment where `reset_mask` is set (default all) plays task `task_index[b]` to its
     end; the others sit idle. An environment left without a valid action is ended in the vector
     env too (`end_episodes`), so it takes no further steps.
 
     `choose(views, acting)` returns flat action indices (B,) (only the acting entries are used)
-    and a dict of extras for the step's record. `before_step(world, acting)` is called with the
-    decoded actions (metres, NaN where not acting) just before they are executed.
+    and a dict of extras for the step's record. `before_step(world, acting, kinds)` is called with
+    the decoded actions (metres, NaN where not acting) and their primitives (indices into
+    `maps.primitives`) just before they are executed. With several primitives the environments
+    (made with the same `primitives`) take each action as (k, four floats).
 
     Returns one record per step (arrays over the B environments; `acting` says which took the
-    step), the last observation as (images, mask, views), and the initial coverages (B,).
+    step; `primitive` names what each ran), the last observation as (images, mask, views), and the initial coverages (B,).
     """
     B = envs.num_envs
     if envs.metadata.get("autoreset_mode") != AutoresetMode.DISABLED:
@@ -55,14 +57,18 @@ def play_episodes(envs, maps: ActionMaps, choose, task_index, reset_mask=None, d
             break
         index, extra = choose(views, acting)
         index = torch.as_tensor(index).cpu()
-        world = np.full((B, 4), np.nan)
-        world[acting] = maps.decode(index[torch.as_tensor(acting)], views.select(acting))
+        world, kinds = np.full((B, 4), np.nan), np.zeros(B, dtype=np.int64)
+        kinds[acting], world[acting] = maps.decode_actions(index[torch.as_tensor(acting)], views.select(acting))
         if before_step is not None:
-            before_step(world, acting.copy())
+            before_step(world, acting.copy(), kinds)
         before, coverage_before = positions, infos["coverage"].copy()
-        obs, reward, terminated, truncated, infos = envs.step(np.nan_to_num(world))  # ended rows are ignored
+        action = np.nan_to_num(world)  # ended rows are ignored
+        if len(maps.primitives) > 1:
+            action = tuple((int(k), a.astype(np.float32)) for k, a in zip(kinds, action))
+        obs, reward, terminated, truncated, infos = envs.step(action)
         positions = envs.positions()
         records.append({"images": images, "mask": mask, "index": index, "world": world,
+                        "primitive": np.asarray(infos["primitive"], dtype=object),  # what each env ran
                         "acting": acting.copy(), "reward": reward, "terminated": terminated & acting,
                         "truncated": truncated & acting, "coverage_before": coverage_before,
                         "coverage": infos["coverage"], "initial_coverage": infos["initial_coverage"],

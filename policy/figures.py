@@ -93,7 +93,7 @@ def stack_rows(rows: list[np.ndarray]) -> np.ndarray:
                            for r in rows], axis=0)
 
 
-def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, chosen: int,
+def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, chosen: int | None,
                        world: np.ndarray, title: str) -> np.ndarray:
     """One observation's action probabilities. Left: the policy's input with the chosen action;
     middle: the probability of picking at each image pixel (every view pixel's mass moved to the
@@ -101,10 +101,11 @@ def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, ch
     each over its view, the chosen action's view outlined. The heat maps are log10 p.
 
     image (4, H, W): the observation (RGB-D); views: its Views; probs (R, S, H, W); chosen: the
-    flat index of the action taken; world: that action in metres."""
+    flat index of the action taken (None: an action of another primitive was); world: that action
+    in metres."""
     R, S, H, W = probs.shape
     p = probs.cpu().numpy()
-    r_chosen, s_chosen = (int(v) for v in maps.unravel(torch.tensor([chosen]))[:2])
+    r_chosen, s_chosen = (-1, -1) if chosen is None else (int(v) for v in maps.unravel(torch.tensor([chosen]))[:2])
     zoom = max(1, math.ceil(96 / H))
     images, valid = views.images[0].cpu().numpy(), views.valid[0].cpu().numpy()
     heat = log_heat(p)
@@ -131,8 +132,9 @@ def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, ch
     marginal = heat_overlay(rgb.mean(axis=2), log_heat(pick), pick > 0)
     marginal = cv2.resize(marginal, (side, side), interpolation=cv2.INTER_NEAREST)
     observation = cv2.resize((255 * rgb).astype(np.uint8), (side, side), interpolation=cv2.INTER_NEAREST)
-    draw_action(observation, Camera(side, maps.camera.workspace), world, maps.primitive)
-    text(observation, "input, chosen action", (4, 14), 0.4)
+    if chosen is not None:
+        draw_action(observation, Camera(side, maps.camera.workspace), world, maps.primitive)
+    text(observation, "input, chosen action" if chosen is not None else "input", (4, 14), 0.4)
     text(marginal, f"{'pick' if maps.primitive == 'place' else 'fling centre'} probability, all views", (4, 14), 0.4)
     gap = np.full((side, 8, 3), 255, np.uint8)
     body = np.concatenate([observation, gap, marginal, gap, grid], axis=1)

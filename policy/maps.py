@@ -15,9 +15,14 @@ either side of it along the view's x axis, and the R rotations span a half turn 
 same turned by 180 degrees). A fling pixel is valid where both grasps are on cloth and inside the
 image.
 
+Several primitives (Cloth Funnels: pick-and-place and fling) are the maps of each, one after the
+other (`PrimitiveMaps`): an index names the primitive and its pixel.
+
     maps = ActionMaps(ActionMapConfig(), resolution=128)
     views = maps.views(obs)                # (B, R, S, C, H, W) images, (B, R, S, H, W) valid mask
     world = maps.decode(index, views)      # (B, 4) pick x, y, place x, y in metres
+    maps = make_maps(ActionMapConfig(), 128, primitives=("place", "fling"))
+    kinds, world = maps.decode_actions(index, maps.views(obs))   # (B,) primitive index, (B, 4) metres
 """
 import math
 from dataclasses import dataclass
@@ -68,6 +73,9 @@ class Views:
         """The views of the observations where `keep` (B,) is true."""
         k = torch.as_tensor(keep, device=self.valid.device)
         return Views(self.images[k], self.valid[k], self.theta[k])
+
+    def to(self, device) -> "Views":
+        return Views(self.images.to(device), self.valid.to(device), self.theta.to(device))
 
 
 class ActionMaps:
@@ -166,6 +174,22 @@ class ActionMaps:
         b = torch.arange(len(images), device=images.device)
         return self._sample(images, self._grid(theta[b, rotation.long(), scale_index.long()], images), 1, "bilinear")
 
+    # ------------------------------------------------------------------ the shared interface of maps
+    @property
+    def primitives(self) -> tuple[str, ...]:
+        return (self.primitive,)
+
+    def decode_actions(self, index: torch.Tensor, views: "Views") -> tuple[np.ndarray, np.ndarray]:
+        """(B,) primitive indices (all 0) and the (B, 4) actions of `decode`."""
+        world = self.decode(index, views)
+        return np.zeros(len(world), dtype=np.int64), world
+
+    def executed_views(self, images: torch.Tensor, mask: torch.Tensor, index: torch.Tensor) -> tuple:
+        """For training on executed actions alone: their views (N, C, H, W), the value head that
+        scores them (N,) (0: one primitive), and their pixels' rows and columns (N,)."""
+        r, s, row, col = self.unravel(index)
+        return self.views_at(images, mask, r, s), torch.zeros_like(row), row, col
+
     def on_cloth_offsets(self) -> tuple[float, ...]:
         """The points of `offsets` that must lie on cloth: the pick, or both of a fling's grasps."""
         return self.offsets()[:1] if self.primitive == "place" else self.offsets()
@@ -241,6 +265,85 @@ class ActionMaps:
             x, y = self.camera.pixel_to_world(image_row.cpu().numpy(), image_col.cpu().numpy())
             out[:, 2 * k], out[:, 2 * k + 1] = x, y
         return out
+
+
+@dataclass
+class MultiViews:
+    """The views of each primitive of a PrimitiveMaps, in its order."""
+    per_primitive: list[Views]
+
+    @property
+    def flat_valid(self) -> torch.Tensor:
+        return torch.cat([v.flat_valid for v in self.per_primitive], dim=1)
+
+    def select(self, keep) -> "MultiViews":
+        return MultiViews([v.select(keep) for v in self.per_primitive])
+
+    def to(self, device) -> "MultiViews":
+        return MultiViews([v.to(device) for v in self.per_primitive])
+
+
+class PrimitiveMaps:
+    """The action maps of several primitives, one after the other: index i < A_0 is pixel i of the
+    first primitive's maps, the next A_1 those of the second, and so on. Every primitive has the
+    views of its own ActionMaps; a network scores primitive k's views with its output head k."""
+
+    def __init__(self, config: ActionMapConfig = ActionMapConfig(), resolution: int = 128,
+                 workspace: float = WORKSPACE, primitives: tuple[str, ...] = ("place", "fling")):
+        if len(primitives) < 2 or len(set(primitives)) != len(primitives):
+            raise ValueError(f"PrimitiveMaps takes two or more distinct primitives of {PRIMITIVES} "
+                             f"(ActionMaps takes one), got {primitives!r}")
+        self.maps = [ActionMaps(config, resolution, workspace, name) for name in primitives]
+        self.config, self.resolution, self.camera = config, int(resolution), self.maps[0].camera
+        self.primitives = tuple(primitives)
+        self.n_actions = sum(m.n_actions for m in self.maps)
+        self.starts = np.cumsum([0] + [m.n_actions for m in self.maps])
+
+    def views(self, images: torch.Tensor, mask: torch.Tensor) -> MultiViews:
+        return MultiViews([m.views(images, mask) for m in self.maps])
+
+    def split(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flat indices (B,) -> (primitive k, index within k's maps), each (B,)."""
+        index = torch.as_tensor(index).long().reshape(-1)
+        if ((index < 0) | (index >= self.n_actions)).any():
+            raise ValueError(f"action index out of range [0, {self.n_actions}): {index.tolist()}")
+        starts = torch.as_tensor(self.starts[1:-1], device=index.device)
+        k = torch.bucketize(index, starts, right=True)
+        return k, index - torch.as_tensor(self.starts, device=index.device)[k]
+
+    def decode_actions(self, index: torch.Tensor, views: MultiViews) -> tuple[np.ndarray, np.ndarray]:
+        """(B,) primitive indices and the (B, 4) actions in metres (pick, place; or the two grasps).
+        An index that is not a valid action of its observation raises ValueError."""
+        k, within = self.split(index)
+        if len(k) != views.flat_valid.shape[0]:
+            raise ValueError(f"need one index per observation ({views.flat_valid.shape[0]}), got {len(k)}")
+        world = np.empty((len(k), 4))
+        for p, maps in enumerate(self.maps):
+            these = (k == p).cpu()
+            if these.any():
+                world[these.numpy()] = maps.decode(within[these], views.per_primitive[p].select(these))
+        return k.cpu().numpy(), world
+
+    def executed_views(self, images: torch.Tensor, mask: torch.Tensor, index: torch.Tensor) -> tuple:
+        """As ActionMaps.executed_views; the head is the action's primitive."""
+        k, within = self.split(index)
+        n, C = images.shape[0], images.shape[1]
+        out = torch.empty(n, C, self.resolution, self.resolution, dtype=images.dtype, device=images.device)
+        row, col = torch.empty_like(within), torch.empty_like(within)
+        for p, maps in enumerate(self.maps):
+            these = k == p
+            if these.any():
+                r, s, row[these], col[these] = maps.unravel(within[these])
+                out[these] = maps.views_at(images[these], mask[these], r, s)
+        return out, k, row, col
+
+
+def make_maps(config: ActionMapConfig, resolution: int, workspace: float = WORKSPACE,
+              primitives: tuple[str, ...] = ("place",)):
+    """ActionMaps for one primitive, PrimitiveMaps for several."""
+    if len(primitives) == 1:
+        return ActionMaps(config, resolution, workspace, primitives[0])
+    return PrimitiveMaps(config, resolution, workspace, tuple(primitives))
 
 
 def observation_tensors(obs: dict, device="cpu") -> tuple[torch.Tensor, torch.Tensor]:

@@ -6,7 +6,7 @@ GPU. `train.Args` takes its defaults from the cpu preset.
 """
 from taichi_cloth.render import WORKSPACE
 
-from .maps import ActionMapConfig, ActionMaps
+from .maps import ActionMapConfig, make_maps
 
 PRESETS = {
     "cpu": {"resolution": 64, "rotations": 8, "scales": "1,2,3", "place_pixels": 5.0, "fling_pixels": 8.0, "margin": 8,
@@ -24,12 +24,17 @@ PRESETS = {
 ARCHITECTURE = ("resolution", "rotations", "scales", "place_pixels", "margin", "width", "depth")
 
 
+def primitives_of(config: dict) -> tuple[str, ...]:
+    """A run's primitives, e.g. ("place",) or ("place", "fling") (files from before the fling: place)."""
+    return tuple(str(config.get("primitives", "place")).split(","))
+
+
 def architecture(config: dict) -> dict:
     """The values of a run's config that a checkpoint must share to be used: ARCHITECTURE, the
-    primitive (files from before the fling are pick-and-place) and, for a fling, its grasp spacing."""
+    primitives and, with a fling among them, its grasp spacing."""
     values = {k: config[k] for k in ARCHITECTURE}
-    values["primitive"] = config.get("primitive", "place")
-    if values["primitive"] == "fling":
+    values["primitives"] = ",".join(primitives_of(config))
+    if "fling" in primitives_of(config):
         values["fling_pixels"] = config["fling_pixels"]
     return values
 
@@ -41,10 +46,11 @@ def check_preset(name: str) -> dict:
     return PRESETS[name]
 
 
-def action_maps(values: dict, workspace: float = WORKSPACE, primitive: str | None = None) -> ActionMaps:
-    """The ActionMaps of a run's (or a preset's) resolution, rotations, scales, place_pixels,
-    fling_pixels, margin, for `primitive` (default the values' own, else pick-and-place)."""
+def action_maps(values: dict, workspace: float = WORKSPACE):
+    """The action maps of a run's (or a preset's) resolution, rotations, scales, place_pixels,
+    fling_pixels, margin and primitives (default pick-and-place): ActionMaps for one primitive,
+    PrimitiveMaps for several."""
     scales = tuple(float(s) for s in str(values["scales"]).split(","))
     config = ActionMapConfig(values["rotations"], scales, values["place_pixels"], values["margin"],
                              fling_pixels=values.get("fling_pixels", ActionMapConfig.fling_pixels))
-    return ActionMaps(config, values["resolution"], workspace, primitive or values.get("primitive", "place"))
+    return make_maps(config, values["resolution"], workspace, primitives_of(values))

@@ -16,10 +16,11 @@ class UNetConfig:
     in_channels: int = 4   # RGB + depth (the two coordinate channels come on top)
     width: int = 32        # channels at full resolution, doubled at every level down
     depth: int = 4         # down-samplings; H and W must be divisible by 2 ** depth
+    heads: int = 1         # output maps: one value per pixel for each primitive
 
     def __post_init__(self):
-        if self.in_channels < 1 or self.width < 1 or self.depth < 1:
-            raise ValueError(f"UNetConfig needs positive in_channels, width, depth, got {self}")
+        if self.in_channels < 1 or self.width < 1 or self.depth < 1 or self.heads < 1:
+            raise ValueError(f"UNetConfig needs positive in_channels, width, depth, heads, got {self}")
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -39,9 +40,10 @@ class UNet(nn.Module):
         self.up = nn.ModuleList([nn.ConvTranspose2d(widths[i + 1], widths[i], 2, stride=2)
                                  for i in reversed(range(config.depth))])
         self.merge = nn.ModuleList([_block(2 * widths[i], widths[i]) for i in reversed(range(config.depth))])
-        self.head = nn.Conv2d(widths[0], 1, 1)
+        self.head = nn.Conv2d(widths[0], config.heads, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) -> (N, H, W) scores, or (N, heads, H, W) with several heads."""
         N, C, H, W = x.shape
         step = 2 ** self.config.depth
         if C != self.config.in_channels or H % step or W % step:
@@ -57,7 +59,8 @@ class UNet(nn.Module):
             skips.append(x)
         for up, merge, skip in zip(self.up, self.merge, reversed(skips[:-1])):
             x = merge(torch.cat([up(x), skip], dim=1))
-        return self.head(x)[:, 0]
+        out = self.head(x)
+        return out[:, 0] if self.config.heads == 1 else out
 
 
 def n_parameters(module: nn.Module) -> int:

@@ -312,11 +312,13 @@ class _Episodes:
                 "end_reason": self.end_reason[b]}
 
     # ------------------------------------------------------------------ pictures
-    def frames(self, actions: np.ndarray | None = None) -> np.ndarray:
+    def frames(self, actions: np.ndarray | None = None, kinds: np.ndarray | None = None) -> np.ndarray:
         """(B, S, S, 3) RGB frames at render_resolution with a pick (dot) and place (arrow) drawn:
-        `actions` (B, 4), default the last ones; a row with a NaN draws nothing."""
+        `actions` (B, 4), default the last ones, as the primitives `kinds` (B,) index (default the
+        last step's); a row with a NaN draws nothing."""
         self.check_open()
         actions = self.last_action if actions is None else np.asarray(actions, dtype=np.float64)
+        names = None if kinds is None else np.array(self.primitives, dtype=object)[np.asarray(kinds)]
         if self._frame_renderer is None:
             self._frame_renderer = Renderer(self.garment.faces, self.garment.n_particles, self.batch,
                                             self.render_resolution, self.workspace,
@@ -325,7 +327,8 @@ class _Episodes:
         camera = self._frame_renderer.camera
         for b in range(self.batch):
             if np.isfinite(actions[b]).all():
-                draw_action(rgb[b], camera, actions[b], self.last_primitive[b] or self.primitives[0])
+                name = names[b] if names is not None else self.last_primitive[b] or self.primitives[0]
+                draw_action(rgb[b], camera, actions[b], name)
         return rgb
 
 
@@ -422,14 +425,19 @@ class _PublicViews:
     def sim(self) -> ClothSim:
         return self._episodes.sim
 
-    def frames(self, actions=None) -> np.ndarray:
+    def frames(self, actions=None, kinds=None) -> np.ndarray:
         """(B, S, S, 3) RGB pictures of the current state at `render_resolution`, whatever the
         render mode, with `actions` (B, 4) drawn as pick (dot) and place (arrow), or for a fling as
-        its two grasps (dots joined by a line), as the last step's primitive; default the last
-        actions; a row with a NaN draws nothing."""
-        if actions is not None and np.shape(actions) != (self._episodes.batch, 4):
-            raise ValueError(f"actions must have shape ({self._episodes.batch}, 4), got {np.shape(actions)}")
-        return self._episodes.frames(actions)
+        its two grasps (dots joined by a line), as the primitives `kinds` (B,) index into
+        `primitives` (default: the last step's); default the last actions; a row with a NaN draws nothing."""
+        B = self._episodes.batch
+        if actions is not None and np.shape(actions) != (B, 4):
+            raise ValueError(f"actions must have shape ({B}, 4), got {np.shape(actions)}")
+        if kinds is not None and (np.shape(kinds) != (B,) or not all(
+                isinstance(k, (int, np.integer)) and 0 <= k < len(self.primitives) for k in np.asarray(kinds).tolist())):
+            raise ValueError(f"kinds must be {B} integers in [0, {len(self.primitives)}) indexing primitives "
+                             f"{self.primitives}, got {kinds!r}")
+        return self._episodes.frames(actions, kinds)
 
     def close(self, **kwargs) -> None:
         """Free the Taichi fields of the simulator and renderers (Taichi keeps them until `ti.reset`

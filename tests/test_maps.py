@@ -247,3 +247,48 @@ def test_single_views_match_the_full_set():
     torch.testing.assert_close(single, views.images[torch.arange(3), rotation, scale])
     kept = views.select(np.array([False, True, True]))
     assert kept.images.shape[0] == 2 and torch.equal(kept.valid[0], views.valid[1])
+
+
+def test_primitive_maps_are_each_primitives_maps_in_turn():
+    """PrimitiveMaps (Cloth Funnels' action space): index i of the second primitive's block is
+    index i of its own ActionMaps; its executed views are those maps' views, with the head of the
+    primitive; a UNet with one head per primitive scores each block with its own head."""
+    from policy.agent import action_scores
+    from policy.maps import MultiViews, PrimitiveMaps, make_maps
+    from policy.unet import UNet, UNetConfig
+    maps = make_maps(CONFIG, RES, primitives=("place", "fling"))
+    place, fling = ActionMaps(CONFIG, RES), ActionMaps(CONFIG, RES, primitive="fling")
+    assert isinstance(maps, PrimitiveMaps) and maps.n_actions == place.n_actions + fling.n_actions
+    torch.manual_seed(0)
+    images = torch.rand(2, 4, RES, RES)
+    mask = torch.zeros(2, RES, RES, dtype=torch.bool)
+    mask[:, 16:48, 12:52] = True
+    views = maps.views(images, mask)
+    assert isinstance(views, MultiViews)
+    torch.testing.assert_close(views.flat_valid, torch.cat([place.views(images, mask).flat_valid,
+                                                            fling.views(images, mask).flat_valid], dim=1), rtol=0, atol=0)
+    valid = [torch.nonzero(v.flat_valid[0])[:, 0] for v in views.per_primitive]
+    picks = torch.tensor([int(valid[0][5]), place.n_actions + int(valid[1][7])])
+    kinds, world = maps.decode_actions(picks, views)
+    np.testing.assert_array_equal(kinds, [0, 1])
+    np.testing.assert_array_equal(world[0], place.decode(picks[:1], place.views(images[:1], mask[:1]))[0])
+    np.testing.assert_array_equal(world[1], fling.decode(picks[1:] - place.n_actions, fling.views(images[1:], mask[1:]))[0])
+    executed, head, row, col = maps.executed_views(images, mask, picks)
+    np.testing.assert_array_equal(head.numpy(), [0, 1])
+    for b, (single, index) in enumerate(((place, picks[0]), (fling, picks[1] - place.n_actions))):
+        r, s, rr, cc = single.unravel(index[None])
+        torch.testing.assert_close(executed[b:b + 1], single.views_at(images[b:b + 1], mask[b:b + 1], r, s), rtol=0, atol=0)
+        assert (int(row[b]), int(col[b])) == (int(rr), int(cc))
+    unet = UNet(UNetConfig(width=4, depth=2, heads=2)).eval()
+    with torch.no_grad():
+        scores = action_scores(unet, views)
+        for k, v in enumerate(views.per_primitive):
+            own = unet(v.images.flatten(0, 2))[:, k].reshape(2, -1)
+            block = scores[:, maps.starts[k]:maps.starts[k + 1]]
+            torch.testing.assert_close(block, own, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="out of range"):
+        maps.split(torch.tensor([maps.n_actions]))
+    with pytest.raises(ValueError, match="not a valid action"):
+        maps.decode_actions(torch.tensor([place.n_actions, 0]), views)
+    with pytest.raises(ValueError, match="two or more distinct primitives"):
+        PrimitiveMaps(CONFIG, RES, primitives=("fling",))

@@ -13,6 +13,7 @@ import torch
 
 import eval
 import train
+from policy.episodes import play_episodes
 from policy.checkpoint import VERSION, check_architecture, header, load_checkpoint
 from policy.maps import ActionMapConfig, ActionMaps
 from policy.ppo import RunningStd, compute_gae, ppo_loss
@@ -127,13 +128,16 @@ def test_args_defaults_are_the_cpu_preset():
     assert train.parse_args(["ppo", "--init", "none"]).init is None  # the command line's "from scratch"
     assert train.parse_args(["pretrain", "--lay-distance", "0"]).lay_distance == 0.0
     assert train.parse_args(["ppo", "--no-reward-scaling"]).reward_scaling is False
-    flingbot = train.parse_args(["pretrain", "--primitive", "fling", "--label", "coverage", "--reward", "over"])
-    assert (flingbot.primitive, flingbot.label, flingbot.reward, flingbot.fling_pixels) == ("fling", "coverage", "over", 8.0)
+    flingbot = train.parse_args(["pretrain", "--primitives", "fling", "--label", "coverage", "--reward", "over"])
+    assert (flingbot.primitives, flingbot.label, flingbot.reward, flingbot.fling_pixels) == ("fling", "coverage", "over", 8.0)
     with pytest.raises(SystemExit):
         train.parse_args(["pretrain", "--preset", "laptop"])
-    for flag, word in (("--primitive", "wave"), ("--reward", "bonus"), ("--label", "depth")):
+    for flag, word in (("--reward", "bonus"), ("--label", "depth")):
         with pytest.raises(SystemExit, match=f"{flag} must be one of .*, got '{word}'"):
             train.parse_args(["pretrain", flag, word])
+    for word in ("wave", "place,place", ""):
+        with pytest.raises(SystemExit, match="--primitives: primitives must be distinct names from"):
+            train.parse_args(["pretrain", "--primitives", word])
 
 
 # ---------------------------------------------------------------------------------- end to end
@@ -204,7 +208,7 @@ def test_stage_2_starts_from_stage_1_or_from_scratch(pretrained, towel_task_file
     capsys.readouterr()
     train_in_process("ppo", "--name", "ft-straight", "--init", str(pre), "--lay-distance", "0",
                      "--total-steps", "2", runs=runs, tasks=towel_task_file)
-    assert "other pick-and-place settings (lay_distance 0.2 -> 0.0)" in capsys.readouterr().err
+    assert "other settings (pick-and-place: lay_distance 0.2 -> 0.0)" in capsys.readouterr().err
     scratch = load_checkpoint(train_in_process("ppo", "--name", "scratch", "--total-steps", "2", runs=runs,
                                                tasks=towel_task_file)["checkpoint"])
     assert scratch["config"]["init"] is None
@@ -282,22 +286,22 @@ def test_checkpoints_never_run_code(tmp_path):
 
 
 def test_flingbot_trains_on_flings_and_plays_them(tmp_path, towel_task_file, monkeypatch):
-    """Stage 1 with --primitive fling --label coverage (FlingBot): the environments fling, the
+    """Stage 1 with --primitives fling --label coverage (FlingBot): the environments fling, the
     checkpoint records the primitive, its settings and the reward, eval.py plays it with flings,
     and a pick-and-place run refuses it as its start."""
     made = []
     real = train.ClothUnfoldVectorEnv
     monkeypatch.setattr(train, "ClothUnfoldVectorEnv", lambda *a, **k: made.append(k) or real(*a, **k))
-    out = train_in_process("pretrain", "--name", "flingbot", "--primitive", "fling", "--label", "coverage",
+    out = train_in_process("pretrain", "--name", "flingbot", "--primitives", "fling", "--label", "coverage",
                            "--reward", "immediate", "--fling-pixels", "4", "--total-steps", "4",
                            runs=tmp_path, tasks=towel_task_file)
     assert (made[0]["primitives"], made[0]["reward"]) == (("fling",), "immediate")
     ckpt = load_checkpoint(out["checkpoint"])
-    assert (ckpt["config"]["primitive"], ckpt["config"]["reward"], ckpt["maps"]["fling_pixels"]) == ("fling", "immediate", 4.0)
+    assert (ckpt["config"]["primitives"], ckpt["config"]["reward"], ckpt["maps"]["fling_pixels"]) == ("fling", "immediate", 4.0)
     assert ckpt["fling"] == asdict(FlingConfig())
     assert "observation/action" in scalar_tags(tmp_path / "flingbot")
     policy = eval.CheckpointPolicy(out["checkpoint"])
-    assert policy.maps.primitive == "fling" and eval.table_fling({"f": policy}) == FlingConfig()
+    assert policy.maps.primitives == ("fling",) and eval.table_fling({"f": policy}) == FlingConfig()
     pictures = {0: []}
     result = eval.evaluate(policy, towel_task_file, 2, 2, max_steps=1, pictures=pictures)
     assert result["actions"] == 2 and len(pictures[0]) == 2
@@ -309,15 +313,42 @@ def test_flingbot_trains_on_flings_and_plays_them(tmp_path, towel_task_file, mon
     np.testing.assert_allclose((left + right) / 2, np.ravel(centre), atol=1e-9)
     # one table with random (a random pick-and-place), each in environments of its own primitive
     random, flingbot = eval.load_policies(["random", out["checkpoint"]])
-    assert (random.maps.primitive, flingbot.maps.primitive) == ("place", "fling")
+    assert (random.maps.primitives, flingbot.maps.primitives) == (("place",), ("fling",))
     place_envs = eval.evaluation_envs(random, towel_task_file, 2, 2, max_steps=1)
-    with pytest.raises(ValueError, match="the environments run \\('place',\\), the policy acts with 'fling'"):
+    with pytest.raises(ValueError, match="the environments run \\('place',\\), the policy acts with \\('fling',\\)"):
         eval.evaluate(policy, towel_task_file, 2, 2, max_steps=1, envs=place_envs)
     table = eval.main(["--policy", f"random,{out['checkpoint']}", "--tasks", str(towel_task_file),
                        "--episodes", "2", "--max-steps", "1"])
     assert table["fling"] == asdict(FlingConfig()) and len(table["results"]) == 2
-    with pytest.raises(ValueError, match=r"primitive: checkpoint 'fling', run 'place'\); use --primitive fling"):
+    with pytest.raises(ValueError, match=r"primitives: checkpoint 'fling', run 'place'\); use --primitives fling"):
         train_in_process("ppo", "--init", out["checkpoint"], "--name", "bad", runs=tmp_path, tasks=towel_task_file)
+
+
+def test_cloth_funnels_chooses_between_fling_and_place(tmp_path, towel_task_file):
+    """Stage 1 with --primitives place,fling (Cloth Funnels): one UNet with a head per primitive,
+    each scoring its own maps; the greedy policy takes the best action of either, the environments
+    run the primitive it names, and eval.py draws a probability figure per primitive."""
+    out = train_in_process("pretrain", "--name", "funnels", "--primitives", "place,fling", "--fling-pixels", "4",
+                           "--total-steps", "4", runs=tmp_path, tasks=towel_task_file)
+    ckpt = load_checkpoint(out["checkpoint"])
+    assert ckpt["unet"]["heads"] == 2 and ckpt["actor"]["head.weight"].shape[0] == 2
+    policy = eval.CheckpointPolicy(out["checkpoint"])
+    assert policy.maps.primitives == ("place", "fling") and policy.maps.n_actions == 2 * 2 * 2 * 32 * 32
+    table = eval.main(["--policy", out["checkpoint"], "--tasks", str(towel_task_file), "--episodes", "2",
+                       "--max-steps", "2", "--visualise", "0", "--out", str(tmp_path / "pictures")])
+    assert table["results"][out["checkpoint"]]["towel"]["episodes"] == 2
+    written = sorted(p.name for p in (tmp_path / "pictures").iterdir())
+    assert [n for n in written if "probabilities" in n] == [
+        "towel-task0-checkpoint-probabilities-fling.png", "towel-task0-checkpoint-probabilities-place.png"]
+    envs = eval.evaluation_envs(policy, towel_task_file, 2, 2, max_steps=2)
+    chosen = []
+    records, _, _ = play_episodes(envs, policy.maps, lambda views, acting: (policy.act(views), {}), [0, 1],
+                                  before_step=lambda world, acting, kinds: chosen.append(kinds[acting]))
+    for r, kinds in zip(records, chosen):  # every environment ran the primitive its index names
+        names = np.array(policy.maps.primitives)
+        assert list(r["primitive"][r["acting"]]) == list(names[kinds])
+        assert list(names[policy.maps.split(r["index"][r["acting"]])[0].numpy()]) == list(names[kinds])
+    envs.close()
 
 
 @pytest.mark.slow
