@@ -266,6 +266,7 @@ class Run:
         last = acting.shape[0] - 1 - np.argmax(acting[::-1], axis=0)  # each env's last step
         final = coverage[last, np.arange(acting.shape[1])]
         initial = records[0]["initial_coverage"]
+        best = np.maximum(initial, np.where(acting, coverage, -np.inf).max(axis=0))
         improved = np.stack([r["improved"] for r in records])[acting]
         returns = (np.stack([r["reward"] for r in records]) * acting).sum(axis=0)
         w = self.writer
@@ -273,6 +274,7 @@ class Run:
         w.add_scalar("charts/episodic_length", float(acting.sum(axis=0).mean()), x)
         w.add_scalar("charts/coverage_final", float(final.mean()), x)
         w.add_scalar("charts/coverage_delta", float((final - initial).mean()), x)
+        w.add_scalar("charts/coverage_best", float(best.mean()), x)
         w.add_scalar("charts/percent_positive", float(100 * improved.mean()), x)
         w.add_scalar("charts/SPS", sps, x)
         for key, value in extra_scalars.items():

@@ -169,15 +169,15 @@ def smooth(values: np.ndarray, weight: float) -> np.ndarray:
     return out
 
 
-def line_plot(title: str, series: list[tuple[str, np.ndarray, np.ndarray]], size=(520, 320),
-              weight: float = 0.8) -> np.ndarray:
-    """One panel: every (label, x, y) as a faint raw line and a smoothed line, axes with ticks."""
+def line_plot(title: str, series: list[tuple], size=(520, 320), weight: float = 0.8) -> np.ndarray:
+    """One panel: every (label, x, y) as a faint raw line and a smoothed line, axes with ticks; a
+    (label, x, y, low, high) also shades its band from low to high (say, the spread of seeds)."""
     w, h = size
     image = np.full((h, w, 3), 255, dtype=np.uint8)
     left, right, top, bottom = 58, 12, 28, 36
     text(image, title, (left, 18), 0.5, (0, 0, 0))
-    xs = np.concatenate([x for _, x, _ in series]) if series else np.array([0.0, 1.0])
-    ys = np.concatenate([y for _, _, y in series]) if series else np.array([0.0, 1.0])
+    xs = np.concatenate([s[1] for s in series]) if series else np.array([0.0, 1.0])
+    ys = np.concatenate([np.concatenate(s[2:]) for s in series]) if series else np.array([0.0, 1.0])
     x0, x1 = 0.0, float(xs.max()) or 1.0
     y0, y1 = float(np.percentile(ys, 1)), float(np.percentile(ys, 99))
     y0, y1 = (y0 - 0.05 * (y1 - y0 or 1), y1 + 0.05 * (y1 - y0 or 1))
@@ -197,9 +197,13 @@ def line_plot(title: str, series: list[tuple[str, np.ndarray, np.ndarray]], size
         text(image, f"{xv:.0f}", (px - (28 if frac == 1 else 14), h - bottom + 16), 0.38, (0, 0, 0))
     text(image, "environment steps", (w // 2 - 60, h - 4), 0.4, (0, 0, 0))
     cv2.rectangle(image, (left, top), (w - right, h - bottom), (0, 0, 0), 1)
-    for k, (name, x, y) in enumerate(series):
+    for k, (name, x, y, *band) in enumerate(series):
         colour = LINE_COLOURS[k % len(LINE_COLOURS)]
         faint = tuple(int(255 - 0.3 * (255 - c)) for c in colour)
+        if band:
+            shade = image.copy()
+            cv2.fillPoly(shade, [np.concatenate([to_pixel(x, band[0]), to_pixel(x, band[1])[::-1]])], colour)
+            image[:] = (0.85 * image + 0.15 * shade).astype(np.uint8)
         cv2.polylines(image, [to_pixel(x, y)], False, faint, 1, cv2.LINE_AA)
         cv2.polylines(image, [to_pixel(x, smooth(y, weight))], False, colour, 2, cv2.LINE_AA)
         text(image, name, (left + 8, top + 16 + 16 * k), 0.42, colour)

@@ -183,7 +183,7 @@ def test_both_stages_run_as_commands(tmp_path, towel_task_file):
     ckpt = load_checkpoint(tmp_path / "pre" / "checkpoint.pt")
     assert ckpt["stage"] == "pretrain" and ckpt["config"]["width"] == 4 and ckpt["step"] == out["steps"]
     assert ckpt["version"] == VERSION and ckpt["pick_place"] == asdict(PickPlaceConfig())
-    assert {"charts/coverage_final", "charts/coverage_delta", "charts/percent_positive", "charts/SPS",
+    assert {"charts/coverage_final", "charts/coverage_delta", "charts/coverage_best", "charts/percent_positive", "charts/SPS",
             "charts/episodic_return", "losses/value_loss", "observation/action"} <= scalar_tags(tmp_path / "pre")
     train_process("ppo", "--name", "ft", "--init", str(tmp_path / "pre" / "checkpoint.pt"), "--total-steps", "8",
                   runs=tmp_path, tasks=towel_task_file)
@@ -362,3 +362,49 @@ def test_two_ranks_train_data_parallel(tmp_path, towel_task_file):
     assert r0["grad_updates"] == r1["grad_updates"] > 0
     for key, value in r0["actor"].items():  # averaged gradients keep the ranks' weights identical
         torch.testing.assert_close(value, r1["actor"][key])
+
+
+def test_experiment_curves_are_the_mean_over_seeds(tmp_path):
+    """policy.experiments averages the seeds' TensorBoard curves at the first seed's steps."""
+    from torch.utils.tensorboard import SummaryWriter
+    from policy.experiments import mean_curves
+    runs = []
+    for seed, (steps, values) in enumerate((([4, 8, 12], [0.1, 0.3, 0.5]), ([5, 10, 15], [0.2, 0.4, 0.6]))):
+        writer = SummaryWriter(str(tmp_path / f"s{seed}"))
+        for x, y in zip(steps, values):
+            writer.add_scalar("charts/coverage_best", y, x)
+        writer.close()
+        runs.append(tmp_path / f"s{seed}")
+    curves = mean_curves(runs, "charts/coverage_best")
+    assert curves["steps"] == [4, 8, 12] and len(curves["per_seed"]) == 2
+    # the second seed at steps 4, 8, 12: 0.2 (held before its first point), 0.32, 0.48
+    np.testing.assert_allclose(curves["mean"], [(0.1 + 0.2) / 2, (0.3 + 0.32) / 2, (0.5 + 0.48) / 2], rtol=1e-6)
+    np.testing.assert_allclose(curves["min"], [0.1, 0.3, 0.48], rtol=1e-6)
+    np.testing.assert_allclose(curves["max"], [0.2, 0.32, 0.5], rtol=1e-6)
+    assert mean_curves(runs, "losses/entropy") is None
+
+
+def test_an_experiment_is_one_command_and_resumes(pretrained, towel_task_file, tmp_path, capsys):
+    """python -m policy.experiments scaling: a stage 2 run per variant, then the figure and its
+    JSON; the same command again keeps the finished runs and only redraws."""
+    from policy import experiments
+    runs, _ = pretrained
+    argv = ["scaling", "--seeds", "0", "--total-steps", "2", "--init", str(runs / "pre" / "checkpoint.pt"),
+            "--runs-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "scaling.png"),
+            "--", *TINY, "--tasks", str(towel_task_file)]
+    result = experiments.main(argv)
+    for variant in ("with-reward-scaling", "without"):
+        ckpt = load_checkpoint(tmp_path / "runs" / "scaling" / f"{variant}-s0" / "checkpoint.pt")
+        assert ckpt["step"] >= 2 and ckpt["config"]["reward_scaling"] == (variant != "without")
+        assert ckpt["config"]["init"] == str(runs / "pre" / "checkpoint.pt")
+    assert set(result["curves"]) == {"with reward scaling", "without"}
+    assert result["curves"]["without"]["losses/value_loss"]["mean"]
+    assert (tmp_path / "scaling.png").stat().st_size > 0
+    assert json.loads((tmp_path / "scaling.json").read_text())["total_steps"] == 2
+    capsys.readouterr()
+    experiments.main(argv)
+    assert capsys.readouterr().out.count("done, kept") == 2
+    with pytest.raises(SystemExit, match="no such stage 1 checkpoint"):
+        experiments.main(["scratch", "--init", str(tmp_path / "missing.pt")])
+    with pytest.raises(SystemExit, match="distinct seeds"):
+        experiments.main(["scratch", "--seeds", "1,1"])
