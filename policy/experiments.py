@@ -6,6 +6,7 @@ preset, on shirts, with train.py), then a PNG of their curves drawn with policy/
     python -m policy.experiments scaling --seeds 0,1,2    # the critic loss with and without reward scaling
     python -m policy.experiments reward --total-steps 300 --seeds 0   # a shorter budget (the figure says so)
     python -m policy.experiments scaling -- --num-envs 2  # flags after -- go to every train.py run
+    python -m policy.experiments reward --variants over   # one variant (say, on another machine)
 
 Each variant is one train.py stage 2 run per seed, in runs/<experiment>/<variant>-s<seed>, from the
 shipped stage 1 checkpoint (`--init`) unless it is PPO from scratch. A run that has reached the
@@ -92,6 +93,8 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("experiment", choices=sorted(EXPERIMENTS), help="which figure")
     parser.add_argument("--seeds", default="0,1,2", help="training seeds, comma separated")
+    parser.add_argument("--variants", default=None, help="only these of the experiment's variants, comma separated "
+                                                          "(default all; the figure draws the runs found of the others)")
     parser.add_argument("--total-steps", type=int, default=PRESETS["cpu"]["total_steps"]["ppo"],
                         help="environment steps of every run (default: the cpu preset's stage 2)")
     parser.add_argument("--init", default=str(ROOT / "assets" / "checkpoints" / "pretrained.pt"),
@@ -110,7 +113,11 @@ def main(argv=None) -> dict:
     if not Path(args.init).is_file():
         raise SystemExit(f"--init {args.init}: no such stage 1 checkpoint; train one with: python train.py pretrain")
     spec = EXPERIMENTS[args.experiment]
-    for variant in spec["variants"]:
+    chosen = list(spec["variants"]) if args.variants is None else [v for v in args.variants.split(",") if v]
+    unknown = [v for v in chosen if v not in spec["variants"]]
+    if unknown or not chosen:
+        raise SystemExit(f"--variants {args.variants!r}: {args.experiment}'s variants are {', '.join(spec['variants'])}")
+    for variant in chosen:
         for seed in seeds:
             command = train_command(args.experiment, variant, seed, args, extra)
             if command is None:
@@ -120,9 +127,11 @@ def main(argv=None) -> dict:
             if subprocess.run(command).returncode != 0:
                 raise SystemExit(f"the run {run_name(args.experiment, variant, seed)} failed (its output is above); "
                                  "run the command again to resume it")
+    found = [v for v in spec["variants"] if v in chosen or all(
+        (Path(args.runs_dir) / run_name(args.experiment, v, s) / "checkpoint.pt").is_file() for s in seeds)]
     curves = {variant: {key: mean_curves([Path(args.runs_dir) / run_name(args.experiment, variant, s) for s in seeds],
                                          key) for key in spec["keys"]}
-              for variant in spec["variants"]}
+              for variant in found}
     budget = PRESETS["cpu"]["total_steps"]["ppo"]
     subtitle = (f"{spec['title']}: mean of seeds {','.join(map(str, seeds))}, {args.total_steps} steps each"
                 + ("" if args.total_steps == budget else f" (the cpu preset: {budget})")

@@ -301,7 +301,8 @@ def test_flingbot_trains_on_flings_and_plays_them(tmp_path, towel_task_file, mon
     assert ckpt["fling"] == asdict(FlingConfig())
     assert "observation/action" in scalar_tags(tmp_path / "flingbot")
     policy = eval.CheckpointPolicy(out["checkpoint"])
-    assert policy.maps.primitives == ("fling",) and eval.table_fling({"f": policy}) == FlingConfig()
+    assert policy.maps.primitives == ("fling",) and eval.table_fling({"r": eval.RandomPolicy.of_preset(),
+                                                                       "f": policy}) == FlingConfig()
     pictures = {0: []}
     result = eval.evaluate(policy, towel_task_file, 2, 2, max_steps=1, pictures=pictures)
     assert result["actions"] == 2 and len(pictures[0]) == 2
@@ -311,15 +312,11 @@ def test_flingbot_trains_on_flings_and_plays_them(tmp_path, towel_task_file, mon
     theta = view.theta[0, r, s]
     centre = policy.maps.camera.pixel_to_world(*(v.numpy() for v in policy.maps.view_to_image(theta, row, col)))
     np.testing.assert_allclose((left + right) / 2, np.ravel(centre), atol=1e-9)
-    # one table with random (a random pick-and-place), each in environments of its own primitive
-    random, flingbot = eval.load_policies(["random", out["checkpoint"]])
+    random, flingbot = eval.load_policies(["random", out["checkpoint"]])  # random picks and places
     assert (random.maps.primitives, flingbot.maps.primitives) == (("place",), ("fling",))
     place_envs = eval.evaluation_envs(random, towel_task_file, 2, 2, max_steps=1)
     with pytest.raises(ValueError, match="the environments run \\('place',\\), the policy acts with \\('fling',\\)"):
         eval.evaluate(policy, towel_task_file, 2, 2, max_steps=1, envs=place_envs)
-    table = eval.main(["--policy", f"random,{out['checkpoint']}", "--tasks", str(towel_task_file),
-                       "--episodes", "2", "--max-steps", "1"])
-    assert table["fling"] == asdict(FlingConfig()) and len(table["results"]) == 2
     with pytest.raises(ValueError, match=r"primitives: checkpoint 'fling', run 'place'\); use --primitives fling"):
         train_in_process("ppo", "--init", out["checkpoint"], "--name", "bad", runs=tmp_path, tasks=towel_task_file)
 
@@ -334,12 +331,15 @@ def test_cloth_funnels_chooses_between_fling_and_place(tmp_path, towel_task_file
     assert ckpt["unet"]["heads"] == 2 and ckpt["actor"]["head.weight"].shape[0] == 2
     policy = eval.CheckpointPolicy(out["checkpoint"])
     assert policy.maps.primitives == ("place", "fling") and policy.maps.n_actions == 2 * 2 * 2 * 32 * 32
-    table = eval.main(["--policy", out["checkpoint"], "--tasks", str(towel_task_file), "--episodes", "2",
+    # one table with random: each plays in environments of its own primitives
+    table = eval.main(["--policy", f"random,{out['checkpoint']}", "--tasks", str(towel_task_file), "--episodes", "2",
                        "--max-steps", "2", "--visualise", "0", "--out", str(tmp_path / "pictures")])
-    assert table["results"][out["checkpoint"]]["towel"]["episodes"] == 2
+    assert table["results"][out["checkpoint"]]["towel"]["episodes"] == 2 and len(table["results"]) == 2
+    assert table["fling"] == asdict(FlingConfig())
     written = sorted(p.name for p in (tmp_path / "pictures").iterdir())
     assert [n for n in written if "probabilities" in n] == [
-        "towel-task0-checkpoint-probabilities-fling.png", "towel-task0-checkpoint-probabilities-place.png"]
+        "towel-task0-checkpoint-probabilities-fling.png", "towel-task0-checkpoint-probabilities-place.png",
+        "towel-task0-random-probabilities.png"]
     envs = eval.evaluation_envs(policy, towel_task_file, 2, 2, max_steps=2)
     chosen = []
     records, _, _ = play_episodes(envs, policy.maps, lambda views, acting: (policy.act(views), {}), [0, 1],
@@ -390,20 +390,21 @@ def test_an_experiment_is_one_command_and_resumes(pretrained, towel_task_file, t
     from policy import experiments
     runs, _ = pretrained
     argv = ["scaling", "--seeds", "0", "--total-steps", "2", "--init", str(runs / "pre" / "checkpoint.pt"),
-            "--runs-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "scaling.png"),
+            "--runs-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "scaling.png"), "--variants", "without",
             "--", *TINY, "--tasks", str(towel_task_file)]
     result = experiments.main(argv)
-    for variant in ("with-reward-scaling", "without"):
-        ckpt = load_checkpoint(tmp_path / "runs" / "scaling" / f"{variant}-s0" / "checkpoint.pt")
-        assert ckpt["step"] >= 2 and ckpt["config"]["reward_scaling"] == (variant != "without")
-        assert ckpt["config"]["init"] == str(runs / "pre" / "checkpoint.pt")
-    assert set(result["curves"]) == {"with reward scaling", "without"}
-    assert result["curves"]["without"]["losses/value_loss"]["mean"]
+    ckpt = load_checkpoint(tmp_path / "runs" / "scaling" / "without-s0" / "checkpoint.pt")
+    assert ckpt["step"] >= 2 and ckpt["config"]["reward_scaling"] is False
+    assert ckpt["config"]["init"] == str(runs / "pre" / "checkpoint.pt")
+    assert not (tmp_path / "runs" / "scaling" / "with-reward-scaling-s0").exists()  # not asked for
+    assert set(result["curves"]) == {"without"} and result["curves"]["without"]["losses/value_loss"]["mean"]
     assert (tmp_path / "scaling.png").stat().st_size > 0
     assert json.loads((tmp_path / "scaling.json").read_text())["total_steps"] == 2
     capsys.readouterr()
     experiments.main(argv)
-    assert capsys.readouterr().out.count("done, kept") == 2
+    assert capsys.readouterr().out.count("done, kept") == 1
+    with pytest.raises(SystemExit, match="scaling's variants are with reward scaling, without"):
+        experiments.main([*argv[:-len(TINY) - 3], "--variants", "with"])
     with pytest.raises(SystemExit, match="no such stage 1 checkpoint"):
         experiments.main(["scratch", "--init", str(tmp_path / "missing.pt")])
     with pytest.raises(SystemExit, match="distinct seeds"):
