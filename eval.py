@@ -50,7 +50,11 @@ from taichi_cloth.tasks import DEFAULT_DIR, default_task_file, generate_command,
 CATEGORY_ORDER = ("shirt", "pants", "jumpsuit", "skirt", "dress")
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
 NAMED = ("random", "pretrained", "ppo-scratch", "clothppo")  # the shipped cpu-preset policies
-LABELS = {"random": "random (masked uniform)", "pretrained": "Cloth Funnels-P (stage 1, greedy)",
+NOT_SHIPPED = {  # the paper's rows without a shipped checkpoint yet, and the command that trains each
+    "flingbot": "python train.py pretrain --primitives fling --label coverage --name flingbot-cpu",
+    "clothfunnels": "python train.py pretrain --primitives place,fling --name clothfunnels-cpu"}
+LABELS = {"random": "random (masked uniform)", "flingbot": "FlingBot", "clothfunnels": "Cloth Funnels",
+          "pretrained": "Cloth Funnels-P (stage 1, greedy)",
           "ppo-scratch": "PPO from scratch", "clothppo": "ClothPPO"}
 RENDER_SIZE = 512  # episode pictures are rendered at this size, then cropped to the cloth
 
@@ -142,6 +146,10 @@ def load_policy(spec: str, device: str = "cpu"):
     if spec in NAMED and not path.is_file():
         raise SystemExit(f"the shipped checkpoint {path} is missing: restore it (git checkout -- {path}) "
                          f"or train it with the commands in README.md")
+    if spec in NOT_SHIPPED and not path.is_file():
+        run = NOT_SHIPPED[spec].split("--name ")[1]
+        raise SystemExit(f"no {LABELS[spec]} checkpoint is shipped yet: train one with {NOT_SHIPPED[spec]} "
+                         f"and pass --policy runs/{run}/checkpoint.pt")
     if not path.is_file():
         raise SystemExit(f"unknown policy {spec!r}: give a checkpoint path or one of {list(NAMED)}")
     try:

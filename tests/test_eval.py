@@ -303,6 +303,10 @@ def test_missing_shipped_checkpoint_and_short_names(tmp_path, monkeypatch):
     monkeypatch.setattr(evaluation, "CHECKPOINTS", tmp_path)
     with pytest.raises(SystemExit, match="shipped checkpoint .*clothppo.pt is missing"):
         evaluation.load_policy("clothppo")
+    with pytest.raises(SystemExit, match="no FlingBot checkpoint is shipped yet: train one with python train.py "
+                                         "pretrain --primitives fling --label coverage --name flingbot-cpu and pass "
+                                         "--policy runs/flingbot-cpu/checkpoint.pt"):
+        evaluation.load_policy("flingbot")
     assert evaluation.short_names(["clothppo", "runs/a/checkpoint.pt", "runs/b/checkpoint.pt", "x/best.pt"]) == {
         "clothppo": "clothppo", "runs/a/checkpoint.pt": "a-checkpoint", "runs/b/checkpoint.pt": "b-checkpoint",
         "x/best.pt": "best"}
