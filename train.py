@@ -276,6 +276,9 @@ class Run:
         w.add_scalar("charts/coverage_delta", float((final - initial).mean()), x)
         w.add_scalar("charts/coverage_best", float(best.mean()), x)
         w.add_scalar("charts/percent_positive", float(100 * improved.mean()), x)
+        if len(self.maps.primitives) > 1:  # how often the policy chose to fling
+            ran = np.stack([r["primitive"] for r in records])[acting]
+            w.add_scalar("charts/fling_share", float(np.mean(ran == "fling")), x)
         w.add_scalar("charts/SPS", sps, x)
         for key, value in extra_scalars.items():
             w.add_scalar(key, value, x)

@@ -329,6 +329,7 @@ def test_cloth_funnels_chooses_between_fling_and_place(tmp_path, towel_task_file
                            "--total-steps", "4", runs=tmp_path, tasks=towel_task_file)
     ckpt = load_checkpoint(out["checkpoint"])
     assert ckpt["unet"]["heads"] == 2 and ckpt["actor"]["head.weight"].shape[0] == 2
+    assert "charts/fling_share" in scalar_tags(tmp_path / "funnels")
     policy = eval.CheckpointPolicy(out["checkpoint"])
     assert policy.maps.primitives == ("place", "fling") and policy.maps.n_actions == 2 * 2 * 2 * 32 * 32
     # one table with random: each plays in environments of its own primitives
