@@ -61,8 +61,9 @@ RENDER_SIZE = 512  # episode pictures are rendered at this size, then cropped to
 
 def describe_space(policy) -> str:
     c = policy.maps.config
+    fling = f", fling {c.fling_pixels:g} px" if "fling" in policy.maps.primitives else ""
     return (f"{policy.resolution} px, {c.rotations} rotations x scales {','.join(f'{s:g}' for s in c.scales)}, "
-            f"place {c.place_pixels:g} px, margin {c.margin}{'' if c.adaptive else ', fixed zoom'}")
+            f"place {c.place_pixels:g} px{fling}, margin {c.margin}{'' if c.adaptive else ', fixed zoom'}")
 
 
 class CheckpointPolicy:
@@ -171,8 +172,8 @@ def load_policies(specs: list[str], seed: int = 0, preset: str | None = None, de
         place = ActionMaps(policy.maps.config, policy.resolution, policy.maps.camera.workspace)  # random picks and places
         reference, source = RandomPolicy(place, policy.resolution, seed, policy.preset), f"checkpoint {first}"
 
-    def space(p):
-        return p.resolution, asdict(p.maps.config)
+    def space(p):  # the views and the pick-and-place maps; a fling's spacing is its policy's own
+        return p.resolution, {k: v for k, v in asdict(p.maps.config).items() if k != "fling_pixels"}
 
     for spec, policy in loaded.items():
         if space(policy) != space(reference):
@@ -496,10 +497,12 @@ def main(argv=None) -> dict:
     pick_place, fling = table_pick_place(policies, args.lay_distance), table_fling(policies)
     primitive = asdict(pick_place)
     for spec, policy in policies.items():
-        changed = "" if spec == "random" else pick_place_changes(policy.pick_place, primitive)
-        if changed:
-            print(f"note: {spec} was trained with other pick-and-place settings than this table's "
-                  f"({changed})", file=sys.stderr)
+        for name, played, now, used in (("pick-and-place", getattr(policy, "pick_place", None), primitive, "place"),
+                                        ("fling", getattr(policy, "fling", None), asdict(fling), "fling")):
+            changed = pick_place_changes(played, now) if played and used in policy.maps.primitives else ""
+            if changed:
+                print(f"note: {spec} was trained with other {name} settings than this table's ({changed})",
+                      file=sys.stderr)
     table, started = {}, time.perf_counter()
     with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
         for category, path in files.items():

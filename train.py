@@ -132,6 +132,10 @@ def parse_args(argv=None) -> Args:
         check_primitives(primitives_of(asdict(args)))
     except ValueError as e:
         raise SystemExit(f"--primitives: {e}") from e
+    try:
+        action_maps(asdict(args))
+    except ValueError as e:  # rotations, scales, place and fling pixels, margin
+        raise SystemExit(f"the action maps' flags: {e}") from e
     if args.init == "none":  # the command line's word for "from scratch"
         args.init = None
     if args.total_steps is None:
@@ -204,7 +208,8 @@ class Run:
             self.load_resume()
         if self.rank == 0:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            self.writer = SummaryWriter(str(self.run_dir))
+            # a resumed run's writer drops what the killed run logged after its last checkpoint
+            self.writer = SummaryWriter(str(self.run_dir), purge_step=self.global_step if args.resume else None)
             if not args.resume:
                 table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
                 self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
@@ -298,7 +303,7 @@ class Run:
         draw_action(rgb, self.maps.camera, world[0], self.maps.primitives[kinds[0]])
         self.writer.add_image("observation/action", rgb, x, dataformats="HWC")
         tiles = probs / probs.max().clamp(min=1e-12)  # each primitive's R x S maps, one block of rows each
-        R, S, H, W = self.maps.config.rotations, len(self.maps.config.scales), self.maps.resolution, self.maps.resolution
+        S, H, W = len(self.maps.config.scales), self.maps.resolution, self.maps.resolution
         tiles = tiles.reshape(-1, S, H, W)
         grid = torch.cat([torch.cat(list(tiles[r]), dim=1) for r in range(tiles.shape[0])], dim=0)
         self.writer.add_image("observation/action_probability", grid[None].cpu(), x)

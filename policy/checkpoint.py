@@ -66,7 +66,9 @@ def check_architecture(state: dict, config: dict, path) -> None:
     mismatched = {k: (theirs.get(k), ours.get(k)) for k in keys if theirs.get(k) != ours.get(k)}
     if mismatched:
         detail = ", ".join(f"{k}: checkpoint {a!r}, run {b!r}" for k, (a, b) in mismatched.items())
-        fix = f"--primitives {theirs['primitives']}" if "primitives" in mismatched else f"--preset {state['preset']}"
+        fix = (f"--primitives {theirs['primitives']}" if "primitives" in mismatched else
+               f"--fling-pixels {theirs['fling_pixels']:g}" if list(mismatched) == ["fling_pixels"] else
+               f"--preset {state['preset']}")
         raise ValueError(f"checkpoint {path} was trained with preset {state['preset']!r} and does not fit "
                          f"this run ({detail}); use {fix} or a matching checkpoint")
 

@@ -10,7 +10,8 @@ preset, on shirts, with train.py), then a PNG of their curves drawn with policy/
 
 Each variant is one train.py stage 2 run per seed, in runs/<experiment>/<variant>-s<seed>, from the
 shipped stage 1 checkpoint (`--init`) unless it is PPO from scratch. A run that has reached the
-budget is kept and a killed one resumed, so a stopped command picks up where it was. The figure
+budget is kept and a killed one resumed, so a stopped command picks up where it was; a run started
+with other settings is refused. The figure
 has one panel per key and one line per variant: the mean over the seeds at the first seed's logged
 steps (each seed interpolated there), raw (faint) and smoothed with weight 0.2 (bold), as the paper
 draws them, shaded from the lowest seed to the highest; the JSON beside it holds every curve, per
@@ -48,18 +49,32 @@ def run_name(experiment: str, variant: str, seed: int) -> str:
     return f"{experiment}/{variant.replace(' ', '-')}-s{seed}"
 
 
+RECORD = "experiment.json"  # in each run's folder: the settings it was started with
+
+
 def train_command(experiment: str, variant: str, seed: int, args, extra: list[str]) -> list[str] | None:
-    """The train.py command of one run, None if it has reached the budget (a killed one resumes)."""
+    """The train.py command of one run, None if it has reached the budget (a killed one resumes).
+    A run started with other settings (another --init, other train.py flags, a larger budget) is
+    refused, not mixed into the figure."""
     run_dir = Path(args.runs_dir) / run_name(experiment, variant, seed)
+    flags = [*extra, *EXPERIMENTS[experiment]["variants"][variant]]
+    wanted = {"seed": seed, "init": str(args.init), "train_flags": flags}
     resume = []
     if (run_dir / "checkpoint.pt").is_file():
-        if load_checkpoint(run_dir / "checkpoint.pt")["step"] >= args.total_steps:
+        recorded = json.loads((run_dir / RECORD).read_text()) if (run_dir / RECORD).is_file() else None
+        ckpt = load_checkpoint(run_dir / "checkpoint.pt")
+        if recorded != wanted or ckpt["config"]["total_steps"] > args.total_steps:
+            raise SystemExit(f"{run_dir} was trained with other settings ({recorded}, "
+                             f"{ckpt['config']['total_steps']} steps) than this command's ({wanted}, "
+                             f"{args.total_steps} steps): remove it, or pass another --runs-dir")
+        if ckpt["step"] >= args.total_steps:
             return None
         resume = ["--resume"]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(run_dir / RECORD, lambda f: f.write(json.dumps(wanted)), mode="w")
     return [sys.executable, str(ROOT / "train.py"), "ppo", "--preset", "cpu", "--seed", str(seed),
             "--name", run_name(experiment, variant, seed), "--runs-dir", str(args.runs_dir),
-            "--total-steps", str(args.total_steps), "--init", str(args.init), *extra,
-            *EXPERIMENTS[experiment]["variants"][variant], *resume]
+            "--total-steps", str(args.total_steps), "--init", str(args.init), *flags, *resume]
 
 
 def mean_curves(runs: list[Path], key: str) -> dict | None:

@@ -146,7 +146,9 @@ def probability_figure(maps, image: torch.Tensor, views, probs: torch.Tensor, ch
 # ---------------------------------------------------------------------------------- training curves
 
 def read_scalars(run_dir: str | Path, keys: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """key -> (steps, values) from a run's TensorBoard event files (missing keys are left out)."""
+    """key -> (steps, values) from a run's TensorBoard event files (missing keys are left out), in
+    the order they were written; where a resumed or restarted run logged a step again, the points
+    of the abandoned run from that step on are dropped, so the steps increase."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir() or not list(run_dir.glob("events.out.tfevents.*")):
         raise FileNotFoundError(f"no TensorBoard event files in {run_dir}: give a run folder of train.py")
@@ -155,8 +157,12 @@ def read_scalars(run_dir: str | Path, keys: list[str]) -> dict[str, tuple[np.nda
     out = {}
     for key in keys:
         if key in events.Tags()["scalars"]:
-            points = events.Scalars(key)
-            out[key] = (np.array([e.step for e in points], dtype=float), np.array([e.value for e in points]))
+            kept = []
+            for e in sorted(events.Scalars(key), key=lambda e: e.wall_time):
+                while kept and kept[-1].step >= e.step:
+                    kept.pop()
+                kept.append(e)
+            out[key] = (np.array([e.step for e in kept], dtype=float), np.array([e.value for e in kept]))
     return out
 
 

@@ -327,6 +327,7 @@ def test_shipped_checkpoints_load_safely_with_the_cpu_preset(name):
     assert policy.resolution == PRESETS["cpu"]["resolution"] and policy.preset == "cpu"
     random = evaluation.RandomPolicy.of_preset("cpu")
     assert evaluation.describe_space(policy) == evaluation.describe_space(random)
+    assert evaluation.load_policies(["random", name], preset="cpu")[1].maps.config == policy.maps.config
     assert policy.maps.shape[:2] == (PRESETS["cpu"]["rotations"], 3)
     ckpt = load_checkpoint(evaluation.CHECKPOINTS / f"{name}.pt")
     assert ckpt["preset"] == "cpu" and (ckpt["critic"] is None) == (name == "pretrained")

@@ -465,21 +465,22 @@ def test_per_stage_agrees_with_per_cloth_on_a_pile():
 # fast_math=False) and were pinned again, on the AMD EPYC. On an AMD EPYC with AVX-512 (family
 # 26) the adaptive-substep defaults gave other bits from the drop on (the distance cases the same);
 # the commits of the pin gave those same bits there, and with fast_math=False the same bits as
-# today's code, so that host's pair is listed too. Each entry: the drops, then the folds.
-PINNED = {
-    ("per_cloth", "distance"): ({"34f1e32ac6aab08047d00e118a6828046156af849a7fc58ca582e8549e99694e"},
-                                {"15df9ad91bc32129eb0b6498159505eeed963a3e6f6860bd1c86d437f176fee6"}),
-    ("per_stage", "distance"): ({"34f1e32ac6aab08047d00e118a6828046156af849a7fc58ca582e8549e99694e"},
-                                {"62bcd3d9d5169fff809212a1078015f7bbad168951386d6278df852641b09737",
-                                 "2a1115d6bc61a923c1dbaf02c98b8edb88de127ce50c7be3ccd68353a22012d1"}),  # AMD EPYC
-    ("per_cloth", "defaults"): ({"21abc2b7e5281b674b07160f560c83b0d81e4af91950983718ab6525b2c00e87",
-                                 "3c315c58ad7237da29efecc41009c6b1f0a4b6ffb77b4f1e712503b44f34b43d"},  # AVX-512
-                                {"5f89f5d2522181642047631cbd5bd285d2979bc5148fabbbba83ecb876372e40",
-                                 "6cff9436758f679e2f4b86cce9599c8aa807fd4a1071d18514d8f435f6936497"}),  # AVX-512
-    ("per_stage", "defaults"): ({"b61cb851965dcad06dbbc38e2cbf6e5d97b8e7e7f4a97e67a1a79c1d142e081e",
-                                 "a452e5fa8b26e7a3ea246f5d88226a9aa41679b76ac6b22aff9afab2dd723381"},  # AVX-512
-                                {"b60642d932a17889e24b24f28c39f07e304cc8ed8b68656143c079aff6d5cc95",  # AMD EPYC
-                                 "e0eca031bd129cc43a4ed0b0d94042c6f1ac5c4e9cd1392b4064107daeb79280"}),  # AVX-512
+# today's code, so that host's pair is listed too.
+PINNED = {  # (drop, fold) of each kind of host
+    ("per_cloth", "distance"): {("34f1e32ac6aab08047d00e118a6828046156af849a7fc58ca582e8549e99694e",
+                                 "15df9ad91bc32129eb0b6498159505eeed963a3e6f6860bd1c86d437f176fee6")},
+    ("per_stage", "distance"): {("34f1e32ac6aab08047d00e118a6828046156af849a7fc58ca582e8549e99694e",
+                                 "62bcd3d9d5169fff809212a1078015f7bbad168951386d6278df852641b09737"),
+                                ("34f1e32ac6aab08047d00e118a6828046156af849a7fc58ca582e8549e99694e",  # AMD EPYC
+                                 "2a1115d6bc61a923c1dbaf02c98b8edb88de127ce50c7be3ccd68353a22012d1")},
+    ("per_cloth", "defaults"): {("21abc2b7e5281b674b07160f560c83b0d81e4af91950983718ab6525b2c00e87",
+                                 "5f89f5d2522181642047631cbd5bd285d2979bc5148fabbbba83ecb876372e40"),
+                                ("3c315c58ad7237da29efecc41009c6b1f0a4b6ffb77b4f1e712503b44f34b43d",  # AVX-512
+                                 "6cff9436758f679e2f4b86cce9599c8aa807fd4a1071d18514d8f435f6936497")},
+    ("per_stage", "defaults"): {("b61cb851965dcad06dbbc38e2cbf6e5d97b8e7e7f4a97e67a1a79c1d142e081e",  # AMD EPYC
+                                 "b60642d932a17889e24b24f28c39f07e304cc8ed8b68656143c079aff6d5cc95"),
+                                ("a452e5fa8b26e7a3ea246f5d88226a9aa41679b76ac6b22aff9afab2dd723381",  # AVX-512
+                                 "e0eca031bd129cc43a4ed0b0d94042c6f1ac5c4e9cd1392b4064107daeb79280")},
 }
 
 
@@ -508,10 +509,10 @@ def test_positions_match_pinned_hashes(solver, physics):
     assert pick_and_place(sim, np.array([[0.15, 0.0]]), np.array([[-0.02, 0.02]]), fold)["grasped"][0]
     hashes.append(hashlib.sha256(sim.positions().tobytes()).hexdigest())
     print(solver, physics, hashes)
-    drops, folds = PINNED[solver, physics]
+    drops = {drop for drop, _ in PINNED[solver, physics]}
     assert hashes[0] in drops, f"the drop gave {hashes[0]}: on a new kind of host, add it to PINNED; else the physics changed"
-    assert hashes[1] in folds, (f"the fold gave {hashes[1]}: on a new kind of host with the other pins "
-                                "passing, add it to PINNED; else the physics changed")
+    assert tuple(hashes) in PINNED[solver, physics], (f"the fold gave {hashes[1]}: on a new kind of host with the "
+                                                      "other pins passing, add it to PINNED; else the physics changed")
 
 
 def test_two_grippers_and_regrasp(towel, towel_sim):

@@ -138,6 +138,8 @@ def test_args_defaults_are_the_cpu_preset():
     for word in ("wave", "place,place", ""):
         with pytest.raises(SystemExit, match="--primitives: primitives must be distinct names from"):
             train.parse_args(["pretrain", "--primitives", word])
+    with pytest.raises(SystemExit, match="the action maps' flags: need fling_pixels > 0, got 0"):
+        train.parse_args(["pretrain", "--primitives", "fling", "--fling-pixels", "0"])
 
 
 # ---------------------------------------------------------------------------------- end to end
@@ -330,6 +332,11 @@ def test_cloth_funnels_chooses_between_fling_and_place(tmp_path, towel_task_file
     ckpt = load_checkpoint(out["checkpoint"])
     assert ckpt["unet"]["heads"] == 2 and ckpt["actor"]["head.weight"].shape[0] == 2
     assert "charts/fling_share" in scalar_tags(tmp_path / "funnels")
+    tuned = train_in_process("ppo", "--init", out["checkpoint"], "--primitives", "place,fling", "--fling-pixels", "4",
+                             "--name", "funnels-ppo", "--total-steps", "2", runs=tmp_path, tasks=towel_task_file)
+    tuned = load_checkpoint(tuned["checkpoint"])  # stage 2 on both primitives: actor and critic with two heads
+    assert tuned["critic"]["unet.head.weight"].shape[0] == 2
+    assert not torch.equal(tuned["actor"]["head.weight"], ckpt["actor"]["head.weight"])
     policy = eval.CheckpointPolicy(out["checkpoint"])
     assert policy.maps.primitives == ("place", "fling") and policy.maps.n_actions == 2 * 2 * 2 * 32 * 32
     # one table with random: each plays in environments of its own primitives
@@ -366,9 +373,11 @@ def test_two_ranks_train_data_parallel(tmp_path, towel_task_file):
 
 
 def test_experiment_curves_are_the_mean_over_seeds(tmp_path):
-    """policy.experiments averages the seeds' TensorBoard curves at the first seed's steps."""
+    """policy.experiments averages the seeds' TensorBoard curves at the first seed's steps; a run
+    that logged steps again after a resume is read as its last branch."""
     from torch.utils.tensorboard import SummaryWriter
     from policy.experiments import mean_curves
+    from policy.figures import read_scalars
     runs = []
     for seed, (steps, values) in enumerate((([4, 8, 12], [0.1, 0.3, 0.5]), ([5, 10, 15], [0.2, 0.4, 0.6]))):
         writer = SummaryWriter(str(tmp_path / f"s{seed}"))
@@ -383,6 +392,14 @@ def test_experiment_curves_are_the_mean_over_seeds(tmp_path):
     np.testing.assert_allclose(curves["min"], [0.1, 0.3, 0.48], rtol=1e-6)
     np.testing.assert_allclose(curves["max"], [0.2, 0.32, 0.5], rtol=1e-6)
     assert mean_curves(runs, "losses/entropy") is None
+    # a run resumed from step 20 (without purge_step) logged 30 and 40 again: the new points count
+    for steps, values in (([10, 20, 30, 40], [1.0, 2.0, 3.0, 4.0]), ([30, 40, 50], [30.0, 40.0, 50.0])):
+        writer = SummaryWriter(str(tmp_path / "resumed"))
+        for x, y in zip(steps, values):
+            writer.add_scalar("charts/coverage_best", y, x)
+        writer.close()
+    steps, values = read_scalars(tmp_path / "resumed", ["charts/coverage_best"])["charts/coverage_best"]
+    assert steps.tolist() == [10, 20, 30, 40, 50] and values.tolist() == [1.0, 2.0, 30.0, 40.0, 50.0]
 
 
 def test_an_experiment_is_one_command_and_resumes(pretrained, towel_task_file, tmp_path, capsys):
@@ -404,6 +421,8 @@ def test_an_experiment_is_one_command_and_resumes(pretrained, towel_task_file, t
     capsys.readouterr()
     experiments.main(argv)
     assert capsys.readouterr().out.count("done, kept") == 1
+    with pytest.raises(SystemExit, match="was trained with other settings"):  # not mixed into the figure
+        experiments.main([*argv, "--ent-coef", "0.01"])
     with pytest.raises(SystemExit, match="scaling's variants are with reward scaling, without"):
         experiments.main([*argv[:-len(TINY) - 3], "--variants", "with"])
     with pytest.raises(SystemExit, match="no such stage 1 checkpoint"):
