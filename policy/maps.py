@@ -380,10 +380,11 @@ class SpatialActions(gym.Wrapper):
         super().__init__(env)
         resolution = env.observation_space["rgb"].shape[0]
         self.primitives = env.unwrapped.primitives
-        self.maps_of = {name: ActionMaps(config, resolution, env.unwrapped.workspace, name) for name in self.primitives}
+        self.all_maps = make_maps(config, resolution, env.unwrapped.workspace, self.primitives)
+        self.maps_of = {m.primitive: m for m in getattr(self.all_maps, "maps", [self.all_maps])}
         self.maps = self.maps_of[self.primitives[0]]
         self.per_primitive = self.maps.n_actions
-        n = self.per_primitive * len(self.primitives)
+        n = self.all_maps.n_actions
         self.action_space = gym.spaces.Discrete(n)
         self.observation_space = gym.spaces.Dict({
             **env.observation_space.spaces,
@@ -392,7 +393,7 @@ class SpatialActions(gym.Wrapper):
 
     def _observe(self, obs: dict) -> dict:
         images, mask = observation_tensors(obs)
-        self._views = [self.maps_of[name].views(images, mask) for name in self.primitives]
+        self._views = self.all_maps.views(images, mask)
         return {**obs, "action_mask": self.action_masks().astype(np.int8)}
 
     def reset(self, **kwargs):
@@ -404,7 +405,7 @@ class SpatialActions(gym.Wrapper):
         sb3-contrib's MaskablePPO looks for them."""
         if self._views is None:
             raise RuntimeError("call reset() before action_masks()")
-        return np.concatenate([views.flat_valid[0].numpy() for views in self._views])
+        return self._views.flat_valid[0].numpy()
 
     def step(self, action):
         if self._views is None:
@@ -413,9 +414,8 @@ class SpatialActions(gym.Wrapper):
         if isinstance(action, (bool, np.bool_)) or not (self.action_space.contains(action) or (
                 isinstance(action, (int, np.integer)) and 0 <= action < n)):
             raise ValueError(f"action must be an integer in [0, {n}), got {action!r}")
-        k, index = divmod(int(action), self.per_primitive)
-        name = self.primitives[k]
-        world = self.maps_of[name].decode(torch.tensor([index]), self._views[k])[0].astype(np.float32)
+        kinds, world = self.all_maps.decode_actions(torch.tensor([int(action)]), self._views)
+        k, world = int(kinds[0]), world[0].astype(np.float32)
         obs, reward, terminated, truncated, info = self.env.step(world if len(self.primitives) == 1 else (k, world))
         obs = self._observe(obs)
         if not (terminated or truncated) and not obs["action_mask"].any():
