@@ -92,10 +92,17 @@ def test_running_std_is_the_variance_of_every_return_seen():
     np.testing.assert_array_equal(restored.returns, scaler.returns)
 
 
-def test_pretraining_overfits_a_fixed_batch():
+@pytest.mark.parametrize("primitives", [("place",), ("place", "fling")])
+def test_pretraining_overfits_a_fixed_batch(primitives):
+    """Stage 1's loss on fixed labels falls tenfold; with two primitives each label trains the head
+    of its action's primitive, on that primitive's view, and the learned scores are read back
+    through the full maps (action_scores) at the labelled actions."""
+    from policy.agent import action_scores
+    from policy.maps import make_maps
     torch.manual_seed(0)
-    maps = ActionMaps(ActionMapConfig(rotations=4, scales=(1.0, 2.0), place_pixels=3, margin=2), 32)
-    unet = UNet(UNetConfig(width=8, depth=2))
+    maps = make_maps(ActionMapConfig(rotations=4, scales=(1.0, 2.0), place_pixels=3, margin=2, fling_pixels=3), 32,
+                     primitives=primitives)
+    unet = UNet(UNetConfig(width=8, depth=2, heads=len(primitives)))
     images = torch.rand(8, 4, 32, 32)
     mask = torch.zeros(8, 32, 32, dtype=torch.bool)
     mask[:, 8:24, 8:24] = True
@@ -109,6 +116,9 @@ def test_pretraining_overfits_a_fixed_batch():
         loss.backward()
         optimizer.step()
     assert float(loss) < first / 10
+    with torch.no_grad():
+        scores = action_scores(unet, maps.views(images, mask))[torch.arange(8), index]
+    torch.testing.assert_close(scores, label, atol=0.3, rtol=0)  # smooth-L1 to a tenth of the start
 
 
 def test_args_defaults_are_the_cpu_preset():
