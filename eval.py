@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from policy import figures
 from policy.agent import action_scores
-from policy.checkpoint import load_checkpoint, pick_place_changes
+from policy.checkpoint import load_checkpoint, primitive_changes
 from policy.episodes import NO_VALID_PICK, play_episodes
 from policy.maps import ActionMapConfig, ActionMaps, MultiViews, make_maps
 from policy.presets import PRESETS, action_maps, primitives_of
@@ -50,9 +50,8 @@ from taichi_cloth.tasks import DEFAULT_DIR, default_task_file, generate_command,
 CATEGORY_ORDER = ("shirt", "pants", "jumpsuit", "skirt", "dress")
 CHECKPOINTS = Path(__file__).resolve().parent / "assets" / "checkpoints"
 NAMED = ("random", "pretrained", "ppo-scratch", "clothppo")  # the shipped cpu-preset policies
-NOT_SHIPPED = {  # the paper's rows without a shipped checkpoint yet, and the command that trains each
-    "flingbot": "python train.py pretrain --primitives fling --label coverage --name flingbot-cpu",
-    "clothfunnels": "python train.py pretrain --primitives place,fling --name clothfunnels-cpu"}
+NOT_SHIPPED = {  # the paper's rows without a shipped checkpoint yet, and the stage 1 flags that train each
+    "flingbot": "--primitives fling --label coverage", "clothfunnels": "--primitives place,fling"}
 LABELS = {"random": "random (masked uniform)", "flingbot": "FlingBot", "clothfunnels": "Cloth Funnels",
           "pretrained": "Cloth Funnels-P (stage 1, greedy)",
           "ppo-scratch": "PPO from scratch", "clothppo": "ClothPPO"}
@@ -148,9 +147,8 @@ def load_policy(spec: str, device: str = "cpu"):
         raise SystemExit(f"the shipped checkpoint {path} is missing: restore it (git checkout -- {path}) "
                          f"or train it with the commands in README.md")
     if spec in NOT_SHIPPED and not path.is_file():
-        run = NOT_SHIPPED[spec].split("--name ")[1]
-        raise SystemExit(f"no {LABELS[spec]} checkpoint is shipped yet: train one with {NOT_SHIPPED[spec]} "
-                         f"and pass --policy runs/{run}/checkpoint.pt")
+        raise SystemExit(f"no {LABELS[spec]} checkpoint is shipped yet: train one with python train.py pretrain "
+                         f"{NOT_SHIPPED[spec]} --name {spec}-cpu and pass --policy runs/{spec}-cpu/checkpoint.pt")
     if not path.is_file():
         raise SystemExit(f"unknown policy {spec!r}: give a checkpoint path or one of {list(NAMED)}")
     try:
@@ -294,7 +292,7 @@ def evaluate(policy, tasks_path, episodes: int, num_envs: int, max_steps: int = 
             frames = envs.frames(world, kinds)
             for b, steps in drawn.items():
                 if acting[b]:
-                    steps.append({"frame": frames[b], "world": world[b], "primitive": policy.maps.primitives[kinds[b]]})
+                    steps.append({"frame": frames[b], "world": world[b]})
 
         records, _, initial = play_episodes(envs, policy.maps, choose, task, reset_mask=np.arange(B) < n,
                                             before_step=draw if drawn else None)
@@ -497,12 +495,13 @@ def main(argv=None) -> dict:
     pick_place, fling = table_pick_place(policies, args.lay_distance), table_fling(policies)
     primitive = asdict(pick_place)
     for spec, policy in policies.items():
-        for name, played, now, used in (("pick-and-place", getattr(policy, "pick_place", None), primitive, "place"),
-                                        ("fling", getattr(policy, "fling", None), asdict(fling), "fling")):
-            changed = pick_place_changes(played, now) if played and used in policy.maps.primitives else ""
-            if changed:
-                print(f"note: {spec} was trained with other {name} settings than this table's ({changed})",
-                      file=sys.stderr)
+        if spec == "random":
+            continue
+        played = {"pick_place": policy.pick_place, "fling": policy.fling}
+        for name, changed in primitive_changes(played, {"pick_place": primitive, "fling": asdict(fling)},
+                                               policy.maps.primitives).items():
+            print(f"note: {spec} was trained with other {name} settings than this table's ({changed})",
+                  file=sys.stderr)
     table, started = {}, time.perf_counter()
     with tqdm(total=args.episodes * len(files) * len(policies), unit="episode") as bar:
         for category, path in files.items():

@@ -42,7 +42,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from policy.agent import Agent
-from policy.checkpoint import (check_architecture, cpu_state, header, load_checkpoint, pick_place_changes,
+from policy.checkpoint import (check_architecture, cpu_state, header, load_checkpoint, primitive_changes,
                                save_checkpoint)
 from policy.episodes import play_episodes
 from policy.labels import LABELS, step_label
@@ -222,12 +222,8 @@ class Run:
     def primitive_changes(self, state: dict) -> str:
         """Where the settings `state` recorded for this run's primitives differ from this run's
         ('' if none), e.g. 'pick-and-place: lay_distance 0.2 -> 0.0'."""
-        changes = []
-        for name, key, primitive in (("pick-and-place", "pick_place", "place"), ("fling", "fling", "fling")):
-            if primitive in self.maps.primitives:
-                changed = pick_place_changes(state.get(key) or {}, self.primitive_settings()[key])
-                changes += [f"{name}: {changed}"] * bool(changed)
-        return "; ".join(changes)
+        changes = primitive_changes(state, self.primitive_settings(), self.maps.primitives)
+        return "; ".join(f"{name}: {changed}" for name, changed in changes.items())
 
     def allreduce_gradients(self) -> None:
         if not self.distributed:
@@ -340,8 +336,9 @@ class Run:
             raise ValueError(f"{path} is a {state['config']['stage']} run, not {self.args.stage}")
         played = {k: state["config"].get(k, v) for k, v in (("reward", "threshold"), ("label", "canonical"))}
         changed = [f"{k} {v} -> {getattr(self.args, k)}" for k, v in played.items() if v != getattr(self.args, k)]
-        if self.primitive_changes(state):
-            changed.insert(0, self.primitive_changes(state))
+        settings = self.primitive_changes(state)
+        if settings:
+            changed.insert(0, settings)
         if changed:
             raise ValueError(f"{path} was played with other settings ({'; '.join(changed)}): resume with the code "
                              "and flags that started the run, or start a new run with --name")

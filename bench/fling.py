@@ -86,7 +86,7 @@ def picture_rows(tasks, before: np.ndarray, after: np.ndarray, picks_a, picks_b,
     return np.concatenate(rows, axis=0)
 
 
-def measure(category: str, n: int, n_crossings: int) -> dict:
+def measure(category: str, n: int, n_crossings: int, picture: bool = False) -> dict:
     tasks = load_tasks(default_task_file(category), category)
     n = min(n, len(tasks))
     g, x0 = tasks.garment, tasks.positions[:n]
@@ -127,7 +127,8 @@ def measure(category: str, n: int, n_crossings: int) -> dict:
            "flings_per_second_batch": round(n / batch_seconds, 3), "mismatches": mismatches,
            "per_task": {"before": np.round(before, 4).tolist(), "after": np.round(after, 4).tolist(),
                         "frames": result["frames"].tolist()}}
-    row["_picture"] = picture_rows(tasks, x0, sim.positions(), picks_a, picks_b, before, after)
+    if picture:
+        row["_picture"] = picture_rows(tasks, x0, sim.positions(), picks_a, picks_b, before, after)
     if n_crossings:
         row["crossings"] = [{"task": b, "fling": crossings_per_substep(tasks, x0[b], "fling"),
                              "place": crossings_per_substep(tasks, x0[b], "place")}
@@ -152,8 +153,9 @@ def main(argv=None) -> None:
     init_taichi("cpu")
     rows, pictures = [], []
     for category in categories:
-        rows.append(measure(category, args.tasks, args.crossings))
-        pictures.append(rows[-1].pop("_picture"))
+        rows.append(measure(category, args.tasks, args.crossings, picture=bool(args.picture)))
+        if args.picture:
+            pictures.append(rows[-1].pop("_picture"))
         print(json.dumps(rows[-1]), flush=True)
     if args.picture:
         width = max(p.shape[1] for p in pictures)

@@ -59,6 +59,22 @@ def pick_place_changes(played: dict, now: dict) -> str:
     return ", ".join(f"{k} {played.get(k)} -> {v}" for k, v in now.items() if played.get(k) != v)
 
 
+PRIMITIVE_RECORDS = {"place": ("pick_place", "pick-and-place"), "fling": ("fling", "fling")}  # key, name
+
+
+def primitive_changes(played: dict, now: dict, primitives) -> dict[str, str]:
+    """For each of `primitives` whose settings recorded in `played` (a checkpoint's "pick_place"
+    and "fling" entries; a missing one counts as empty) differ from `now` (the same keys): its name
+    -> 'field a -> b, ...'."""
+    out = {}
+    for primitive in primitives:
+        key, name = PRIMITIVE_RECORDS[primitive]
+        changed = pick_place_changes(played.get(key) or {}, now[key])
+        if changed:
+            out[name] = changed
+    return out
+
+
 def check_architecture(state: dict, config: dict, path) -> None:
     """The checkpoint's network and action space must be those of `config` (a run's values)."""
     theirs, ours = architecture(state["config"]), architecture(config)

@@ -52,29 +52,37 @@ def run_name(experiment: str, variant: str, seed: int) -> str:
 RECORD = "experiment.json"  # in each run's folder: the settings it was started with
 
 
+def settings(experiment: str, variant: str, seed: int, args, extra: list[str]) -> dict:
+    """What a run is started with, as its folder records it (RECORD)."""
+    return {"seed": seed, "init": str(args.init), "train_flags": [*extra, *EXPERIMENTS[experiment]["variants"][variant]]}
+
+
+def run_state(run_dir: Path, wanted: dict, total_steps: int) -> str:
+    """"done" (it has reached the budget), "resume" (a killed run) or "new"; a run started with other
+    settings (another --init, other train.py flags, a larger budget) is refused, not mixed into the figure."""
+    if not (run_dir / "checkpoint.pt").is_file():
+        return "new"
+    recorded = json.loads((run_dir / RECORD).read_text()) if (run_dir / RECORD).is_file() else None
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt")
+    if recorded != wanted or ckpt["config"]["total_steps"] > total_steps:
+        raise SystemExit(f"{run_dir} was trained with other settings ({recorded}, {ckpt['config']['total_steps']} "
+                         f"steps) than this command's ({wanted}, {total_steps} steps): remove it, or pass "
+                         "another --runs-dir")
+    return "done" if ckpt["step"] >= total_steps else "resume"
+
+
 def train_command(experiment: str, variant: str, seed: int, args, extra: list[str]) -> list[str] | None:
-    """The train.py command of one run, None if it has reached the budget (a killed one resumes).
-    A run started with other settings (another --init, other train.py flags, a larger budget) is
-    refused, not mixed into the figure."""
-    run_dir = Path(args.runs_dir) / run_name(experiment, variant, seed)
-    flags = [*extra, *EXPERIMENTS[experiment]["variants"][variant]]
-    wanted = {"seed": seed, "init": str(args.init), "train_flags": flags}
-    resume = []
-    if (run_dir / "checkpoint.pt").is_file():
-        recorded = json.loads((run_dir / RECORD).read_text()) if (run_dir / RECORD).is_file() else None
-        ckpt = load_checkpoint(run_dir / "checkpoint.pt")
-        if recorded != wanted or ckpt["config"]["total_steps"] > args.total_steps:
-            raise SystemExit(f"{run_dir} was trained with other settings ({recorded}, "
-                             f"{ckpt['config']['total_steps']} steps) than this command's ({wanted}, "
-                             f"{args.total_steps} steps): remove it, or pass another --runs-dir")
-        if ckpt["step"] >= args.total_steps:
-            return None
-        resume = ["--resume"]
+    """The train.py command of one run, None if it has reached the budget (a killed one resumes)."""
+    name = run_name(experiment, variant, seed)
+    run_dir, wanted = Path(args.runs_dir) / name, settings(experiment, variant, seed, args, extra)
+    state = run_state(run_dir, wanted, args.total_steps)
+    if state == "done":
+        return None
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(run_dir / RECORD, lambda f: f.write(json.dumps(wanted)), mode="w")
-    return [sys.executable, str(ROOT / "train.py"), "ppo", "--preset", "cpu", "--seed", str(seed),
-            "--name", run_name(experiment, variant, seed), "--runs-dir", str(args.runs_dir),
-            "--total-steps", str(args.total_steps), "--init", str(args.init), *flags, *resume]
+    return [sys.executable, str(ROOT / "train.py"), "ppo", "--preset", "cpu", "--seed", str(seed), "--name", name,
+            "--runs-dir", str(args.runs_dir), "--total-steps", str(args.total_steps), "--init", str(args.init),
+            *wanted["train_flags"], *(["--resume"] if state == "resume" else [])]
 
 
 def mean_curves(runs: list[Path], key: str) -> dict | None:
@@ -142,10 +150,14 @@ def main(argv=None) -> dict:
             if subprocess.run(command).returncode != 0:
                 raise SystemExit(f"the run {run_name(args.experiment, variant, seed)} failed (its output is above); "
                                  "run the command again to resume it")
+    def run_dir(variant, seed):
+        return Path(args.runs_dir) / run_name(args.experiment, variant, seed)
+
+    # the variants not run now are drawn where every seed's run is done with this command's settings
     found = [v for v in spec["variants"] if v in chosen or all(
-        (Path(args.runs_dir) / run_name(args.experiment, v, s) / "checkpoint.pt").is_file() for s in seeds)]
-    curves = {variant: {key: mean_curves([Path(args.runs_dir) / run_name(args.experiment, variant, s) for s in seeds],
-                                         key) for key in spec["keys"]}
+        run_state(run_dir(v, s), settings(args.experiment, v, s, args, extra), args.total_steps) == "done"
+        for s in seeds)]
+    curves = {variant: {key: mean_curves([run_dir(variant, s) for s in seeds], key) for key in spec["keys"]}
               for variant in found}
     budget = PRESETS["cpu"]["total_steps"]["ppo"]
     subtitle = (f"{spec['title']}: mean of seeds {','.join(map(str, seeds))}, {args.total_steps} steps each"
